@@ -1,0 +1,129 @@
+"""Every number of the RMFC in one place: the paper's values and this project's open choices.
+
+The paper (Tsai, Wang, Lin, Section V) fixes the reference model, the membership functions,
+the gains Q, R, sigma1, sigma2 and eps; `../shared/rmfc-spec.md` fixes how to read them. The
+paper leaves the dead zone d0, the parameter box, eps_theta, r_vartheta and vartheta0 open;
+their defaults here are the project's choice for the paper's two-link arm (see README,
+"Open parameters"). Everything is a plain frozen dataclass of tuples, so a configuration
+hashes, compares and prints as data, and no stage keeps a hidden default of its own.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+RULE_BASES = ("grid", "per-joint")
+
+
+@dataclass(frozen=True)
+class Labels:
+    """Gaussian membership functions of one input, `exp(-(x - m)^2 / a)` (paper eq. 4).
+
+    Paper default: five labels NB NS ZE PS PB at m = -1.8, -0.8, 0, 0.8, 1.8 with a = 1/4.
+    """
+
+    centres: tuple[float, ...] = (-1.8, -0.8, 0.0, 0.8, 1.8)
+    widths: tuple[float, ...] = (0.25, 0.25, 0.25, 0.25, 0.25)
+
+    @property
+    def count(self) -> int:
+        return len(self.centres)
+
+
+@dataclass(frozen=True)
+class ReferenceModel:
+    """`qdd_M = L1 q_M + L2 qd_M + v(t)`, `v_i = amplitude_i sin(frequency_i t + phase_i)`
+    (paper eq. 3 and Section V; spec Section 2).
+
+    Paper: L1 = diag(-1, -4), L2 = diag(-1, -2), v1 = pi sin(0.8 pi t),
+    v2 = 1.5 pi cos(pi t) (phase pi/2), q(0) = q_M(0) = (-1.5, -1.2), rates 0.
+    """
+
+    l1: tuple[float, ...] = (-1.0, -4.0)
+    l2: tuple[float, ...] = (-1.0, -2.0)
+    amplitude: tuple[float, ...] = (math.pi, 1.5 * math.pi)
+    frequency: tuple[float, ...] = (0.8 * math.pi, math.pi)
+    phase: tuple[float, ...] = (0.0, 0.5 * math.pi)
+    q0: tuple[float, ...] = (-1.5, -1.2)
+    qd0: tuple[float, ...] = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """`Delta_i = sum_j velocity_gain[i][j] sin(qd_j) + time_amplitude_i sin(time_frequency t)`
+    (paper eq. 32; spec Section 5).
+
+    Paper: Delta_1 = 2.0 sin(qd1) + 2.5 sin(qd2) + 0.5 sin(t),
+           Delta_2 = 5.0 sin(qd1) + 4.0 sin(qd2) + 0.4 sin(t).
+    """
+
+    velocity_gain: tuple[tuple[float, ...], ...] = ((2.0, 2.5), (5.0, 4.0))
+    time_amplitude: tuple[float, ...] = (0.5, 0.4)
+    time_frequency: float = 1.0
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Measurement noise `qbar = q + n_p`, `qdbar = qd + n_v` (spec Section 1 and 5).
+
+    Independent, white, uniform in [low, high] (the paper prints [-0.056, 0.05]); each sample
+    is held for `period` seconds. `seed` makes a run repeatable to the byte.
+    """
+
+    low: float = -0.056
+    high: float = 0.05
+    period: float = 1e-3
+    enabled: bool = False
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """Gains and bounds of the adaptation law (paper eqs. 24-28; spec Section 4).
+
+    Paper values: Q_i = 10 I, sigma1 = 0.002, sigma2 = 0.001, eps = 0.005,
+    R_1 = diag(0.01 I_N, 32000 I_(N+1)), R_2 = diag(0.025 I_N, 20000 I_(N+1)).
+    Open (project's choice, README "Open parameters"): d0, the box
+    (beta_max, omega_min, omega_max, vartheta_max), eps_theta, r_vartheta, vartheta0.
+    Per-joint tuples have one entry per joint.
+    """
+
+    q_weight: tuple[float, ...] = (10.0, 10.0)
+    sigma1: float = 0.002
+    sigma2: float = 0.001
+    eps: float = 0.005
+    r_beta: tuple[float, ...] = (0.01, 0.025)
+    r_omega: tuple[float, ...] = (32000.0, 20000.0)
+    r_vartheta: tuple[float, ...] = (1.0, 1.0)
+    d0: tuple[float, ...] = (1.0, 0.3)
+    eps_theta: float = 0.005
+    beta_max: tuple[float, ...] = (100.0, 100.0)
+    omega_min: tuple[float, ...] = (0.01, 0.01)
+    omega_max: tuple[float, ...] = (0.1, 0.4)
+    vartheta0: tuple[float, ...] = (8.0, 20.0)
+    vartheta_max: tuple[float, ...] = (32.0, 80.0)
+
+
+@dataclass(frozen=True)
+class RMFCConfig:
+    """The whole controller and scenario: n joints, rule base, labels, reference, gains.
+
+    `labels` holds one `Labels` per controller input, ordered [qbar_1..qbar_n,
+    qdbar_1..qdbar_n]; `rule_base` is "grid" (the paper's full grid over all 2n inputs,
+    N = K^(2n)) or "per-joint" (joint i's rules read only (qbar_i, qdbar_i), N = K^2).
+    """
+
+    n: int = 2
+    rule_base: str = "grid"
+    labels: tuple[Labels, ...] = field(default_factory=lambda: (Labels(),) * 4)
+    reference: ReferenceModel = field(default_factory=ReferenceModel)
+    adaptation: Adaptation = field(default_factory=Adaptation)
+    disturbance: Disturbance = field(default_factory=Disturbance)
+    noise: Noise = field(default_factory=Noise)
+
+
+def paper_config(**changes: object) -> RMFCConfig:
+    """The paper's two-link configuration (Section V), with keyword overrides."""
+    return replace(RMFCConfig(), **changes)
