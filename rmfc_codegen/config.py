@@ -127,3 +127,118 @@ class RMFCConfig:
 def paper_config(**changes: object) -> RMFCConfig:
     """The paper's two-link configuration (Section V), with keyword overrides."""
     return replace(RMFCConfig(), **changes)
+
+
+class ConfigError(ValueError):
+    """A configuration value out of its bounds; the message names the field and the bound."""
+
+
+def _finite(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise ConfigError(f"{name} = {value!r}: must be a finite number")
+
+
+def _length(name: str, values: tuple, n: int) -> None:
+    if len(values) != n:
+        raise ConfigError(f"{name} has {len(values)} entries: needs n = {n} (one per joint)")
+    for k, v in enumerate(values):
+        _finite(f"{name}[{k}]", v)
+
+
+def _each(name: str, values: tuple, test, bound: str) -> None:
+    for k, v in enumerate(values):
+        if not test(v):
+            raise ConfigError(f"{name}[{k}] = {v!r}: must be {bound}")
+
+
+def validate_config(config: RMFCConfig) -> RMFCConfig:
+    """Check every field of `config` against its bound (spec Sections 2-4); return it.
+
+    Raises ConfigError naming the field and the bound broken, e.g.
+    "reference.l1[0] = 1.0: must be < 0 (the reference model must be stable)".
+    """
+    n = config.n
+    if not isinstance(n, int) or n < 1:
+        raise ConfigError(f"n = {n!r}: must be an integer >= 1")
+    if config.rule_base not in RULE_BASES:
+        raise ConfigError(f"rule_base = {config.rule_base!r}: must be one of {RULE_BASES}")
+    if len(config.labels) != 2 * n:
+        raise ConfigError(
+            f"labels has {len(config.labels)} entries: needs 2n = {2 * n} "
+            "(one per input qbar_1..qbar_n, qdbar_1..qdbar_n)"
+        )
+    for k, lab in enumerate(config.labels):
+        if lab.count < 1:
+            raise ConfigError(f"labels[{k}].centres is empty: needs at least one label")
+        if len(lab.widths) != lab.count:
+            raise ConfigError(
+                f"labels[{k}].widths has {len(lab.widths)} entries: needs one per centre "
+                f"({lab.count})"
+            )
+        for j, m in enumerate(lab.centres):
+            _finite(f"labels[{k}].centres[{j}]", m)
+        _each(f"labels[{k}].widths", lab.widths, lambda a: math.isfinite(a) and a > 0, "> 0")
+    if config.rule_base == "per-joint":
+        counts = [config.labels[i].count * config.labels[n + i].count for i in range(n)]
+        if len(set(counts)) != 1:
+            raise ConfigError(
+                f"labels: the per-joint rule base needs the same rule count K_i * K_(n+i) for "
+                f"every joint (got {counts})"
+            )
+
+    ref = config.reference
+    for name in ("l1", "l2", "amplitude", "frequency", "phase", "q0", "qd0"):
+        _length(f"reference.{name}", getattr(ref, name), n)
+    _each("reference.l1", ref.l1, lambda v: v < 0, "< 0 (the reference model must be stable)")
+    _each("reference.l2", ref.l2, lambda v: v < 0, "< 0 (the reference model must be stable)")
+
+    ad = config.adaptation
+    for name in ("q_weight", "r_beta", "r_omega", "r_vartheta", "d0", "beta_max",
+                 "omega_min", "omega_max", "vartheta0", "vartheta_max"):
+        _length(f"adaptation.{name}", getattr(ad, name), n)
+    for name in ("sigma1", "sigma2", "eps", "eps_theta"):
+        _finite(f"adaptation.{name}", getattr(ad, name))
+    for name in ("q_weight", "r_beta", "r_omega", "r_vartheta", "beta_max", "vartheta_max"):
+        _each(f"adaptation.{name}", getattr(ad, name), lambda v: v > 0, "> 0")
+    _each("adaptation.d0", ad.d0, lambda v: v >= 0, ">= 0")
+    for name in ("sigma1", "sigma2"):
+        if getattr(ad, name) < 0:
+            raise ConfigError(f"adaptation.{name} = {getattr(ad, name)!r}: must be >= 0")
+    if ad.eps <= 0:
+        raise ConfigError(f"adaptation.eps = {ad.eps!r}: must be > 0")
+    if ad.eps_theta <= 0:
+        raise ConfigError(f"adaptation.eps_theta = {ad.eps_theta!r}: must be > 0")
+    _each(
+        "adaptation.omega_min", ad.omega_min, lambda v: v > ad.eps_theta,
+        f"> adaptation.eps_theta = {ad.eps_theta!r} (so that ghat_i > 0 always)",
+    )
+    for k, (lo, hi) in enumerate(zip(ad.omega_min, ad.omega_max, strict=True)):
+        if not lo < hi:
+            raise ConfigError(
+                f"adaptation.omega_max[{k}] = {hi!r}: must be > adaptation.omega_min[{k}] = {lo!r}"
+            )
+    for k, (v0, vmax) in enumerate(zip(ad.vartheta0, ad.vartheta_max, strict=True)):
+        if abs(v0) > vmax:
+            raise ConfigError(
+                f"adaptation.vartheta0[{k}] = {v0!r}: must lie in "
+                f"[-vartheta_max, vartheta_max] = [{-vmax!r}, {vmax!r}]"
+            )
+
+    dist = config.disturbance
+    if len(dist.velocity_gain) != n:
+        raise ConfigError(
+            f"disturbance.velocity_gain has {len(dist.velocity_gain)} rows: needs n = {n}"
+        )
+    for i, row in enumerate(dist.velocity_gain):
+        _length(f"disturbance.velocity_gain[{i}]", row, n)
+    _length("disturbance.time_amplitude", dist.time_amplitude, n)
+    _finite("disturbance.time_frequency", dist.time_frequency)
+
+    noise = config.noise
+    _finite("noise.low", noise.low)
+    _finite("noise.high", noise.high)
+    if not noise.low <= noise.high:
+        raise ConfigError(f"noise.high = {noise.high!r}: must be >= noise.low = {noise.low!r}")
+    if not (math.isfinite(noise.period) and noise.period > 0):
+        raise ConfigError(f"noise.period = {noise.period!r}: must be > 0")
+    return config

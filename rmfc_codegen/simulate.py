@@ -1,0 +1,317 @@
+"""Fixed-step simulation of the closed loop (`build.ClosedLoop`).
+
+Backend "vm": a classical RK4 step built as a CasADi Function over `rhs`, accumulated
+(`mapaccum`) over the steps between two output samples and again over the samples of a
+chunk, so the whole horizon runs inside CasADi's virtual machine; Python only loops over
+chunks (up to CHUNK_STEPS steps each) to update the progress bar (shown after 2 s).
+Measurement noise is held over each noise period (config.noise.period, a whole multiple of
+the step when noise is on), so it is constant within every step.
+
+Output sample k is taken at t_k = k * output_every * step (k = 0..K-1, the last one at the
+horizon): the state there, and tau, ghat as the controller computes them from that state
+and the noise sample held at t_k (at the horizon: the next sample if given, else the last).
+box_violation_max is the largest box violation over the initial state and the state after
+every step.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import weakref
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from tqdm import tqdm
+
+from rmfc_codegen.build import ClosedLoop
+from rmfc_codegen.config import RMFCConfig
+
+# Steps per chunk of the VM backend: large enough that Python's per-chunk cost (moving the
+# state in and out) is negligible, small enough for a responsive progress bar.
+CHUNK_STEPS = 250
+# A chunk holds the state after each of its steps (mapaccum's output): cap that at 32 MB
+# (n = 3 grid: 93 765 states -> 42 steps per chunk).
+CHUNK_DOUBLES = 4_000_000
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A simulated run, decimated by `output_every` (arrays K x n unless noted)."""
+
+    t: np.ndarray  # (K,)
+    q: np.ndarray
+    qd: np.ndarray
+    qM: np.ndarray
+    qdM: np.ndarray
+    tau: np.ndarray
+    ghat: np.ndarray
+    vartheta: np.ndarray
+    box_violation_max: float
+    theta_final: np.ndarray  # (n(2N+1),)
+    x_final: np.ndarray  # (n_x,)
+
+
+def make_noise_samples(config: RMFCConfig, horizon: float) -> np.ndarray:
+    """(M x 2n) measurement-noise samples [n_p, n_v] for `horizon` seconds: independent,
+    uniform in [noise.low, noise.high], one per noise period, from noise.seed (spec Sec. 5)."""
+    count = max(1, math.ceil(horizon / config.noise.period - 1e-9))
+    rng = np.random.default_rng(config.noise.seed)
+    return rng.uniform(config.noise.low, config.noise.high, size=(count, 2 * config.n))
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _whole_ratio(name: str, value: float, step: float) -> int:
+    ratio = value / step
+    k = round(ratio)
+    if k < 1 or abs(ratio - k) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"{name} = {value!r} must be a whole multiple of step = {step!r}")
+    return int(k)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The validated numbers of one run."""
+
+    steps: int
+    step: float
+    output_every: int
+    steps_per_noise: int
+    noise: np.ndarray  # (M x 2n), M >= steps / steps_per_noise
+    theta0: np.ndarray
+    x0: np.ndarray
+    t0: float
+
+
+def _plan(
+    cl: ClosedLoop,
+    x0: np.ndarray,
+    horizon: float,
+    step: float,
+    noise_samples: np.ndarray | None,
+    theta0: np.ndarray | None,
+    output_every: int,
+    t0: float,
+) -> _Plan:
+    config = cl.controller.config
+    x0 = np.asarray(x0, dtype=float).ravel()
+    if x0.size != cl.n_x:
+        raise ValueError(f"x0 has {x0.size} entries: the closed loop's state has {cl.n_x}")
+    if not np.all(np.isfinite(x0)):
+        first = int(np.flatnonzero(~np.isfinite(x0))[0])
+        raise ValueError(f"x0 has non-finite entries (first at index {first})")
+    if not (_is_real(step) and math.isfinite(step) and step > 0):
+        raise ValueError(f"step = {step!r}: must be a finite number > 0")
+    if not (_is_real(horizon) and math.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"horizon = {horizon!r}: must be a finite number > 0")
+    steps = _whole_ratio("horizon", horizon, step)
+    if not (isinstance(output_every, int | np.integer) and output_every >= 1):
+        raise ValueError(f"output_every = {output_every!r}: must be an integer >= 1")
+    if steps % output_every:
+        raise ValueError(
+            f"output_every = {output_every}: must divide the number of steps ({steps})"
+        )
+    if noise_samples is None and not config.noise.enabled:
+        # no noise: nothing is held, so the noise period does not constrain the step
+        steps_per_noise = 1
+        noise_samples = np.zeros((steps, 2 * config.n))
+    else:
+        steps_per_noise = _whole_ratio(
+            "noise_period (config.noise.period)", config.noise.period, step
+        )
+        if noise_samples is None:
+            noise_samples = make_noise_samples(config, horizon)
+    needed = math.ceil(steps / steps_per_noise)
+    noise = np.asarray(noise_samples, dtype=float)
+    if noise.ndim != 2 or noise.shape[1] != 2 * config.n or noise.shape[0] < needed:
+        raise ValueError(
+            f"noise_samples has shape {noise.shape}: needs ({needed}, {2 * config.n}) or more "
+            "rows (one row [n_p, n_v] per noise period)"
+        )
+    if not np.all(np.isfinite(noise)):
+        raise ValueError("noise_samples has non-finite entries")
+    if theta0 is None:
+        theta0 = x0[cl.theta]
+    theta0 = np.asarray(theta0, dtype=float).ravel()
+    if theta0.size != cl.n_p or not np.all(np.isfinite(theta0)):
+        raise ValueError(f"theta0: needs {cl.n_p} finite entries (got {theta0.size})")
+    if not (_is_real(t0) and math.isfinite(t0)):
+        raise ValueError(f"t0 = {t0!r}: must be a finite number")
+    return _Plan(
+        steps, float(step), int(output_every), steps_per_noise, noise, theta0, x0, float(t0)
+    )
+
+
+# --- VM backend ----------------------------------------------------------------------------
+
+
+def rk4_step(cl: ClosedLoop, step: float) -> ca.Function:
+    """One classical RK4 step x(t) -> x(t + step) of rhs, noise held over the step."""
+    x = ca.MX.sym("x", cl.n_x)
+    t = ca.MX.sym("t")
+    nz = ca.MX.sym("noise", cl.rhs.size1_in(2))
+    p = ca.MX.sym("p", cl.n_p)
+    h = step
+    k1 = cl.rhs(x, t, nz, p)
+    k2 = cl.rhs(x + (h / 2) * k1, t + h / 2, nz, p)
+    k3 = cl.rhs(x + (h / 2) * k2, t + h / 2, nz, p)
+    k4 = cl.rhs(x + h * k3, t + h, nz, p)
+    x_next = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("rk4_step", [x, t, nz, p], [x_next], ["x", "t", "noise", "p"], ["x_next"])
+
+
+def _record_fn(cl: ClosedLoop) -> ca.Function:
+    """x, t, noise, p -> [q; qd; qM; qdM; vartheta; tau; ghat] at one output sample."""
+    n = cl.controller.n
+    x = ca.MX.sym("x", cl.n_x)
+    t = ca.MX.sym("t")
+    nz = ca.MX.sym("noise", 2 * n)
+    p = ca.MX.sym("p", cl.n_p)
+    y = cl.outputs(x, t, nz, p)
+    rec = ca.vertcat(x[: 4 * n], x[cl.vartheta], y[: 2 * n])
+    return ca.Function("record", [x, t, nz, p], [rec])
+
+
+def _chunk_fn(cl: ClosedLoop, step: float, every: int, samples: int) -> ca.Function:
+    """(xa, t_row, noise_cols, p) -> (xa_end, records) over `samples` output intervals of
+    `every` steps; xa = [x; running max of box_violation]."""
+    n_x, n = cl.n_x, cl.controller.n
+    rk4 = rk4_step(cl, step)
+    xa = ca.MX.sym("xa", n_x + 1)
+    t = ca.MX.sym("t")
+    nz = ca.MX.sym("noise", 2 * n)
+    p = ca.MX.sym("p", cl.n_p)
+    x_next = rk4(xa[:n_x], t, nz, p)
+    acc = ca.Function(
+        "rk4_acc", [xa, t, nz, p], [ca.vertcat(x_next, ca.fmax(xa[n_x], cl.box_violation(x_next)))]
+    )
+    # base -1 unrolls the accumulation into a flat chain of calls: for a few hundred steps
+    # this builds ~10x faster than the default nested tower (base 10) and evaluates as fast;
+    # a longer chain than CHUNK_DOUBLES allows keeps the tower (memory ~ base, not steps).
+    flat = {"base": -1}
+    long_chain = every * (n_x + 1) > CHUNK_DOUBLES
+    inner = acc.mapaccum("steps", every, 1, {} if long_chain else flat) if every > 1 else acc
+    t_row = ca.MX.sym("t_row", 1, every)
+    nz_cols = ca.MX.sym("noise_cols", 2 * n, every)
+    record = _record_fn(cl)
+    xa_steps = inner(xa, t_row, nz_cols, p)
+    interval = ca.Function(
+        "interval",
+        [xa, t_row, nz_cols, p],
+        [xa_steps[:, -1], record(xa[:n_x], t_row[0], nz_cols[:, 0], p)],
+    )
+    many = interval.mapaccum("intervals", samples, 1, flat)
+    t_all = ca.MX.sym("t_all", 1, every * samples)
+    nz_all = ca.MX.sym("noise_all", 2 * n, every * samples)
+    xa_all, rec_all = many(xa, t_all, nz_all, p)
+    return ca.Function(
+        "chunk",
+        [xa, t_all, nz_all, p],
+        [xa_all[:, -1], rec_all],
+        ["xa", "t", "noise", "p"],
+        ["xa_end", "records"],
+    )
+
+
+_CHUNK_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _cached_chunk(cl: ClosedLoop, step: float, every: int, samples: int) -> ca.Function:
+    per_loop = _CHUNK_CACHE.setdefault(cl, {})
+    key = (step, every, samples)
+    if key not in per_loop:
+        per_loop[key] = _chunk_fn(cl, step, every, samples)
+    return per_loop[key]
+
+
+def _run_vm(cl: ClosedLoop, plan: _Plan, progress: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """Records (r x K-1 at the start of each output interval), x_final, box_violation_max."""
+    every = plan.output_every
+    intervals = plan.steps // every
+    per_chunk = max(1, min(CHUNK_STEPS, CHUNK_DOUBLES // (cl.n_x + 1)) // every)
+    xa = np.concatenate([plan.x0, [float(cl.box_violation(plan.x0))]])
+    records = []
+    done = 0
+    with tqdm(
+        total=plan.steps, unit="step", disable=not progress, delay=2.0, desc="simulate"
+    ) as bar:
+        while done < intervals:
+            count = min(per_chunk, intervals - done)
+            chunk = _cached_chunk(cl, plan.step, every, count)
+            k = np.arange(done * every, (done + count) * every)
+            t_row = (plan.t0 + k * plan.step)[None, :]
+            nz = plan.noise[k // plan.steps_per_noise].T
+            xa_end, rec = chunk(xa, t_row, nz, plan.theta0)
+            xa = np.asarray(xa_end).ravel()
+            records.append(np.asarray(rec))
+            done += count
+            bar.update(count * every)
+    return np.hstack(records), xa[:-1], float(xa[-1])
+
+
+# A backend runs a validated plan: (closed_loop, plan, progress) -> (records, x_final, bv_max).
+BACKENDS: dict[str, Callable[[ClosedLoop, _Plan, bool], tuple[np.ndarray, np.ndarray, float]]] = {
+    "vm": _run_vm,
+}
+
+# Compiled backends (codegen helper, rmfc_codegen/backends.py): the generated C through
+# CasADi's RK4 integrator over casadi.external ("integrator"), and the C driver loop ("driver").
+from rmfc_codegen.backends import run_driver, run_integrator  # noqa: E402
+
+BACKENDS["integrator"] = run_integrator
+BACKENDS["driver"] = run_driver
+
+
+def simulate(
+    closed_loop: ClosedLoop,
+    x0: np.ndarray,
+    horizon: float,
+    step: float,
+    *,
+    noise_samples: np.ndarray | None = None,
+    theta0: np.ndarray | None = None,
+    t0: float = 0.0,
+    backend: str = "vm",
+    output_every: int = 1,
+    progress: bool = True,
+) -> Trajectory:
+    """Integrate the closed loop from x0 over [t0, t0 + horizon] with fixed RK4 steps.
+
+    noise_samples: (M x 2n), row k = [n_p, n_v] held on t0 + [k P, (k+1) P),
+    P = config.noise.period
+    (a whole multiple of step); default: drawn from config.noise (seeded) when noise is
+    enabled, zeros otherwise. theta0: the sigma-modification's anchor (rhs input p); default
+    the theta part of x0. t0: start time (to continue a run from its x_final).
+    Raises ValueError naming the bad argument.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend = {backend!r}: must be one of {sorted(BACKENDS)}")
+    cl = closed_loop
+    plan = _plan(cl, x0, horizon, step, noise_samples, theta0, output_every, t0)
+    records, x_final, bv_max = BACKENDS[backend](cl, plan, progress)
+    last_noise = plan.noise[min(plan.steps // plan.steps_per_noise, plan.noise.shape[0] - 1)]
+    final = np.asarray(
+        _record_fn(cl)(x_final, plan.t0 + plan.steps * plan.step, last_noise, plan.theta0)
+    ).ravel()
+    rec = np.hstack([records, final[:, None]]).T  # K x r
+    n = cl.controller.n
+    t = plan.t0 + np.arange(rec.shape[0]) * (plan.output_every * plan.step)
+    cols = [rec[:, k * n : (k + 1) * n] for k in range(7)]
+    return Trajectory(
+        t=t,
+        q=cols[0],
+        qd=cols[1],
+        qM=cols[2],
+        qdM=cols[3],
+        vartheta=cols[4],
+        tau=cols[5],
+        ghat=cols[6],
+        box_violation_max=bv_max,
+        theta_final=x_final[cl.theta].copy(),
+        x_final=x_final,
+    )
