@@ -1,0 +1,103 @@
+"""The derive stage's subcommands of `rmfc`: ``rmfc check`` and ``rmfc derive``.
+
+`rmfc_codegen.cli` calls `add_commands`; problems with the user's input are raised as the
+CLI's UserError (printed, exit 2), never as a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .arm import ARMS_DIR, Arm, ArmError, check_file, load_arm, shipped_arms
+from .dynamics import derive_dynamics
+from .model import to_latex
+
+
+def _resolve(spec: str) -> Path:
+    """A path, or the name of a shipped arm (``paper_2link``, ``ur5_like``, ...)."""
+    path = Path(spec)
+    if not path.exists() and spec in shipped_arms():
+        return ARMS_DIR / f"{spec}.toml"
+    return path
+
+
+def add_commands(sub: argparse._SubParsersAction, user_error: type[Exception]) -> None:
+    """Register ``check`` and ``derive`` on the `rmfc` subparsers."""
+    shipped = ", ".join(shipped_arms())
+
+    check = sub.add_parser(
+        "check", help="validate arm description files",
+        description="Report every problem of each arm file at once (exit 2 if any). "
+                    f"ARM is a TOML file or a shipped arm name ({shipped}).")
+    check.add_argument("arms", nargs="+", metavar="ARM")
+    check.set_defaults(func=lambda args: _check(args))
+
+    der = sub.add_parser(
+        "derive", help="derive an arm's dynamics, print a summary, write LaTeX / Python",
+        description="Derive H(q), C(q, qd), g(q) by Lagrange's method and translate them to "
+                    "CasADi; print n, operation counts and times. ARM is a TOML file or a "
+                    f"shipped arm name ({shipped}).")
+    der.add_argument("arm", metavar="ARM")
+    der.add_argument("--latex", metavar="FILE", help="write H, C qd, g as LaTeX")
+    der.add_argument("--python", metavar="FILE",
+                     help="write a standalone NumPy module (mass_matrix, coriolis, ...)")
+    der.add_argument("--no-cache", action="store_true", help="derive afresh, store nothing")
+    der.add_argument("--cache-dir", metavar="DIR",
+                     help="cache directory (default $RMFC_CACHE_DIR/derive or "
+                          "~/.cache/rmfc-codegen/derive)")
+    der.set_defaults(func=lambda args: _derive(args, user_error))
+
+
+def _check(args: argparse.Namespace) -> int:
+    bad = 0
+    for spec in args.arms:
+        path = _resolve(spec)
+        problems = check_file(path)
+        if problems:
+            bad += 1
+            print(f"{path}: {len(problems)} problem{'s' if len(problems) > 1 else ''}",
+                  file=sys.stderr)
+            for p in problems:
+                print(f"  {p}", file=sys.stderr)
+        else:
+            arm = load_arm(path)
+            print(f"{path}: ok ({arm.kind}, n = {arm.n}, joints {', '.join(arm.joint_types)})")
+    return 2 if bad else 0
+
+
+def _write(path: str, text: str, user_error: type[Exception], what: str) -> None:
+    try:
+        Path(path).write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise user_error(f"--{what} {path}: cannot write ({exc.strerror})") from None
+
+
+def _derive(args: argparse.Namespace, user_error: type[Exception]) -> int:
+    try:
+        arm: Arm = load_arm(_resolve(args.arm))
+    except ArmError as exc:
+        raise user_error(str(exc)) from None
+    start = time.perf_counter()
+    dyn = derive_dynamics(arm, cache=not args.no_cache, cache_dir=args.cache_dir)
+    total = time.perf_counter() - start
+    s = dyn.stats
+    title = arm.name or Path(args.arm).stem
+    print(f"arm {title}: {arm.kind}, n = {arm.n}, joints {', '.join(arm.joint_types)}")
+    source = "cache hit" if s.cache_hit else "derived"
+    print(f"  SymPy derivation {s.derive_seconds:.3f} s ({source}), CasADi + NumPy "
+          f"translation {s.translate_seconds:.3f} s, total {total:.3f} s")
+    print(f"  operations in the shared program: {s.operations}")
+    print("  CasADi instructions: " + ", ".join(f"{k} {v}"
+                                               for k, v in s.casadi_instructions.items()))
+    if s.cache_path:
+        print(f"  cache: {s.cache_path}")
+    if args.latex:
+        _write(args.latex, to_latex(dyn.model, title), user_error, "latex")
+        print(f"  wrote LaTeX to {args.latex}")
+    if args.python:
+        _write(args.python, dyn.python_source, user_error, "python")
+        print(f"  wrote Python to {args.python}")
+    return 0
