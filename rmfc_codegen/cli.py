@@ -17,8 +17,23 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     # --- derive stage: rmfc check, rmfc derive ------------------------------------------
+    from derive.commands import add_commands as add_derive_commands
+
+    add_derive_commands(sub, UserError)
     # --- build / reproduce: rmfc paper --------------------------------------------------
+    from rmfc_codegen.reproduce import add_commands as add_paper_commands
+
+    add_paper_commands(sub, UserError)
+    # --- arbitrary arms: rmfc generate, rmfc simulate (arms helper) ---------------------
+    from rmfc_codegen.arms import add_commands as add_arm_commands
+
+    add_arm_commands(sub, UserError)
     # --- export: rmfc export-c ----------------------------------------------------------
+    from rmfc_codegen.export import add_commands as add_export_commands
+    from rmfc_codegen.sampled import add_commands as add_sampled_commands
+
+    add_export_commands(sub)
+    add_sampled_commands(sub)
     del sub
     return parser
 
@@ -26,11 +41,21 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from derive import ArmError
+    from rmfc_codegen.config import ConfigError
+
     try:
         return int(args.func(args) or 0)
-    except UserError as exc:
+    except (UserError, ArmError, ConfigError) as exc:
         print(f"rmfc {args.command}: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # `rmfc ... | head` closed our stdout: not an error of ours. Point stdout at devnull so
+        # the interpreter's final flush does not raise a second time.
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":
