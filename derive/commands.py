@@ -11,9 +11,10 @@ import sys
 import time
 from pathlib import Path
 
-from .arm import ARMS_DIR, Arm, ArmError, check_file, load_arm, shipped_arms
+from .arm import ARMS_DIR, Arm, ArmError, check_file, shipped_arms
 from .dynamics import derive_dynamics
 from .model import to_latex
+from .urdf import load_any, load_urdf
 
 
 def _resolve(spec: str) -> Path:
@@ -31,14 +32,14 @@ def add_commands(sub: argparse._SubParsersAction, user_error: type[Exception]) -
     check = sub.add_parser(
         "check", help="validate arm description files",
         description="Report every problem of each arm file at once (exit 2 if any). "
-                    f"ARM is a TOML file or a shipped arm name ({shipped}).")
+                    f"ARM is a TOML or URDF file or a shipped arm name ({shipped}).")
     check.add_argument("arms", nargs="+", metavar="ARM")
     check.set_defaults(func=lambda args: _check(args))
 
     der = sub.add_parser(
         "derive", help="derive an arm's dynamics, print a summary, write LaTeX / Python",
         description="Derive H(q), C(q, qd), g(q) by Lagrange's method and translate them to "
-                    "CasADi; print n, operation counts and times. ARM is a TOML file or a "
+                    "CasADi; print n, operation counts and times. ARM is a TOML or URDF file or a "
                     f"shipped arm name ({shipped}).")
     der.add_argument("arm", metavar="ARM")
     der.add_argument("--latex", metavar="FILE", help="write H, C qd, g as LaTeX")
@@ -55,7 +56,7 @@ def _check(args: argparse.Namespace) -> int:
     bad = 0
     for spec in args.arms:
         path = _resolve(spec)
-        problems = check_file(path)
+        problems = _problems(path)
         if problems:
             bad += 1
             print(f"{path}: {len(problems)} problem{'s' if len(problems) > 1 else ''}",
@@ -63,9 +64,20 @@ def _check(args: argparse.Namespace) -> int:
             for p in problems:
                 print(f"  {p}", file=sys.stderr)
         else:
-            arm = load_arm(path)
+            arm = load_any(path)
             print(f"{path}: ok ({arm.kind}, n = {arm.n}, joints {', '.join(arm.joint_types)})")
     return 2 if bad else 0
+
+
+def _problems(path: Path) -> list[str]:
+    """Every problem of a TOML arm file; a URDF's loader stops at its first problem."""
+    if path.suffix.lower() != ".urdf":
+        return check_file(path)
+    try:
+        load_urdf(path)
+    except ArmError as exc:
+        return [str(exc)]
+    return []
 
 
 def _write(path: str, text: str, user_error: type[Exception], what: str) -> None:
@@ -77,7 +89,7 @@ def _write(path: str, text: str, user_error: type[Exception], what: str) -> None
 
 def _derive(args: argparse.Namespace, user_error: type[Exception]) -> int:
     try:
-        arm: Arm = load_arm(_resolve(args.arm))
+        arm: Arm = load_any(_resolve(args.arm))
     except ArmError as exc:
         raise user_error(str(exc)) from None
     start = time.perf_counter()

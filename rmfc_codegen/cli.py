@@ -7,9 +7,9 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from rmfc_codegen.errors import UserError
 
-class UserError(Exception):
-    """A problem with the user's input: printed as one message, never as a traceback."""
+__all__ = ["UserError", "build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:

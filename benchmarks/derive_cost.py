@@ -2,7 +2,7 @@
 cache, and evaluation time of the resulting CasADi functions, for planar n = 2..8 and the
 shipped 6-DOF DH arm (``ur5_like``). Prints a markdown table.
 
-    python3 benchmarks/derive.py [--max-planar 8] [--naive-up-to 3] [--evals 2000]
+    python3 benchmarks/derive_cost.py [--max-planar 8] [--naive-up-to 3] [--evals 2000]
 
 Columns: derivation (SymPy, s), translation (CasADi SX Functions + NumPy source, s),
 operations of the shared straight-line program, CasADi instructions of `forward`, and
