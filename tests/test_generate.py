@@ -1,0 +1,253 @@
+"""generate.py and the compiled backends: deterministic, warning-free C whose size does not grow
+with N, compiled evaluations equal to CasADi's virtual machine, compiled simulation equal to
+the VM backend."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import derive
+from rmfc_codegen import backends
+from rmfc_codegen import compile as cc
+from rmfc_codegen.build import build_closed_loop, initial_state
+from rmfc_codegen.config import Labels, paper_config
+from rmfc_codegen.generate import GenerateOptions, generate
+from rmfc_codegen.simulate import simulate
+
+LABELS3 = Labels(centres=(-1.5, 0.0, 1.5), widths=(1.0, 1.0, 1.0))
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("RMFC_CACHE_DIR", str(tmp_path / "cache"))
+
+
+@pytest.fixture(scope="module")
+def paper_dynamics():
+    return derive.derive_dynamics(derive.paper_arm())
+
+
+def n_joint_config(n: int, rule_base: str = "grid", labels: Labels | None = None):
+    """The paper configuration stretched to n joints (per-joint values cycled)."""
+    base = paper_config()
+
+    def cyc(values):
+        return tuple(values[i % len(values)] for i in range(n))
+
+    ref, ad, dist = base.reference, base.adaptation, base.disturbance
+    return replace(
+        base,
+        n=n,
+        rule_base=rule_base,
+        labels=(labels or Labels(),) * (2 * n),
+        reference=replace(ref, **{k: cyc(getattr(ref, k)) for k in
+                                  ("l1", "l2", "amplitude", "frequency", "phase", "q0", "qd0")}),
+        adaptation=replace(ad, **{k: cyc(getattr(ad, k)) for k in
+                                  ("q_weight", "r_beta", "r_omega", "r_vartheta", "d0",
+                                   "beta_max", "omega_min", "omega_max", "vartheta0",
+                                   "vartheta_max")}),
+        disturbance=replace(
+            dist,
+            velocity_gain=tuple(cyc(dist.velocity_gain[i % 2]) for i in range(n)),
+            time_amplitude=cyc(dist.time_amplitude),
+        ),
+    )
+
+
+def toy_plant(q, qd, tau, t):
+    """A cheap n-joint plant (decoupled pendulums) for n != 2."""
+    return (tau - 0.5 * qd - 9.81 * ca.sin(q)) / 5.0
+
+
+def random_point(cl, rng):
+    """A state with theta partly outside its box (so the projection is exercised), t, noise, p."""
+    n = cl.controller.n
+    x = rng.uniform(-1.5, 1.5, cl.n_x)
+    x[cl.theta] = rng.uniform(-1.0, 1.0, cl.n_p) * rng.choice([0.05, 0.5, 5.0], cl.n_p)
+    x[cl.theta] += rng.uniform(0.0, 0.2, cl.n_p)  # omega mostly positive
+    x[cl.vartheta] = rng.uniform(0, 30, n)
+    return x, float(rng.uniform(0, 10)), rng.uniform(-0.05, 0.05, 2 * n), rng.uniform(0, 1, cl.n_p)
+
+
+def vm(f: ca.Function, *args) -> list[np.ndarray]:
+    out = f(*args)
+    out = out if isinstance(out, tuple | list) else [out]
+    return [np.asarray(o, dtype=float).ravel() for o in out]
+
+
+def assert_close(a, b, tol=1e-12):
+    a, b = np.asarray(a), np.asarray(b)
+    scale = max(1.0, float(np.max(np.abs(b))))
+    assert np.max(np.abs(a - b)) <= tol * scale, np.max(np.abs(a - b))
+
+
+# --- the C text --------------------------------------------------------------------------------
+
+
+def test_same_input_gives_same_bytes(paper_dynamics):
+    a = generate(build_closed_loop(paper_config(), paper_dynamics)).source
+    b = generate(build_closed_loop(paper_config(), paper_dynamics)).source
+    assert a == b
+    c = generate(build_closed_loop(paper_config(), paper_dynamics),
+                 GenerateOptions(sample_period=2e-3)).source
+    assert c != a  # an option that changes the code changes the bytes
+
+
+def test_same_bytes_in_another_process():
+    import hashlib
+    import sys
+
+    script = (
+        "import hashlib, derive\n"
+        "from rmfc_codegen.build import build_closed_loop\n"
+        "from rmfc_codegen.config import paper_config\n"
+        "from rmfc_codegen.generate import generate\n"
+        "plant = derive.derive_dynamics(derive.paper_arm(), cache=False)\n"
+        "m = generate(build_closed_loop(paper_config(), plant))\n"
+        "print(hashlib.sha256(m.source.encode()).hexdigest())\n"
+    )
+    child = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                           check=True)
+    # both derive afresh: a derive-cache round trip may reorder a product (see TEAM.md)
+    plant = derive.derive_dynamics(derive.paper_arm(), cache=False)
+    here = generate(build_closed_loop(paper_config(), plant)).source
+    assert child.stdout.strip() == hashlib.sha256(here.encode()).hexdigest()
+
+
+def test_source_leaks_no_time_path_or_address(paper_dynamics, tmp_path):
+    text = generate(build_closed_loop(paper_config(), paper_dynamics)).source
+    assert not re.search(r"\b(19|20)\d\d-\d\d-\d\d\b|\d\d:\d\d:\d\d", text)  # dates, times
+    assert not re.search(r"0x[0-9a-fA-F]{6,}", text)  # addresses
+    for path in ("/tmp", "/home", "/root", "/work", str(tmp_path)):
+        assert path not in text
+    assert "casadi_zeros" not in text  # the NULL-input table is dropped
+
+
+def test_size_does_not_grow_with_rules(paper_dynamics):
+    small = generate(build_closed_loop(paper_config(labels=(LABELS3,) * 4), paper_dynamics))
+    paper = generate(build_closed_loop(paper_config(), paper_dynamics))
+    assert paper.layout.n_x > 6 * small.layout.n_x  # N = 625 against N = 81
+    assert len(paper.source) < 1.1 * len(small.source)
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+@pytest.mark.parametrize("rule_base", ["grid", "per-joint"])
+def test_c99_warning_free(paper_dynamics, tmp_path, rule_base):
+    model = generate(build_closed_loop(paper_config(rule_base=rule_base), paper_dynamics))
+    src = tmp_path / "model.c"
+    src.write_text(model.source)
+    proc = subprocess.run(
+        ["gcc", "-std=c99", "-Wall", "-Wextra", "-pedantic", "-O1", "-c", str(src),
+         "-o", str(tmp_path / "model.o")],
+        capture_output=True, text=True,
+    )
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
+# --- compiled == virtual machine ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("n", "rule_base", "evaluations"),
+    [(1, "grid", 3), (1, "per-joint", 3), (2, "grid", 3), (2, "per-joint", 3),
+     (3, "per-joint", 2), (3, "grid", 1)],
+)
+def test_compiled_equals_vm(paper_dynamics, n, rule_base, evaluations):
+    config = n_joint_config(n, rule_base)
+    plant = paper_dynamics if n == 2 else toy_plant
+    cl = build_closed_loop(config, plant)
+    cm = cc.load(generate(cl))
+    rng = np.random.default_rng(n + 7 * len(rule_base))
+    ctrl = cl.controller
+    for _ in range(evaluations):
+        x, t, nz, p = random_point(cl, rng)
+        (xdot,) = cm.call("rhs", x, t, nz, p)
+        assert_close(xdot, vm(cl.rhs, x, t, nz, p)[0])
+        (y,) = cm.call("outputs", x, t, nz, p)
+        assert_close(y, vm(cl.outputs, x, t, nz, p)[0])
+        (bv,) = cm.call("box", x)
+        assert_close(bv, vm(cl.box_violation, x)[0])
+        xbar = np.concatenate([x[cl.q], x[cl.qd]]) + nz
+        args = (xbar, x[cl.qM], x[cl.qdM], x[cl.theta], x[cl.vartheta], t)
+        (tau,) = cm.call("control", *args)
+        assert_close(tau, vm(ctrl.control, *args)[0])
+        assert_close(tau, y[:n])
+    if n <= 2:  # the sampled controller step: compiled against the VM of the same Function
+        from rmfc_codegen.generate import controller_step_function
+
+        step = controller_step_function(ctrl, config.noise.period, "step")
+        state = np.concatenate([x[cl.qM], x[cl.qdM], x[cl.theta], x[cl.vartheta]])
+        args = (state, xbar[:n], xbar[n:], t, p)
+        nxt, tau = cm.call("controller_step", *args)
+        ref = vm(step, *args)
+        assert_close(nxt, ref[0])
+        assert_close(tau, ref[1])
+
+
+def test_controller_step_holds_tau_and_steps_the_reference(paper_dynamics):
+    cl = build_closed_loop(paper_config(), paper_dynamics)
+    cm = cc.load(generate(cl))
+    rng = np.random.default_rng(3)
+    x, t, nz, p = random_point(cl, rng)
+    n = 2
+    xbar = np.concatenate([x[cl.q], x[cl.qd]])
+    state = np.concatenate([x[cl.qM], x[cl.qdM], x[cl.theta], x[cl.vartheta]])
+    nxt, tau = cm.call("controller_step", state, xbar[:n], xbar[n:], t, p)
+    (tau_now,) = cm.call("control", xbar, x[cl.qM], x[cl.qdM], x[cl.theta], x[cl.vartheta], t)
+    assert_close(tau, tau_now)
+    # the reference model is linear in (qM, qdM) plus v(t): RK4 over 1 ms is accurate to ~1e-12
+    ref = cl.controller.reference
+    h = cl.config.noise.period
+    k = [vm(ref, state[:n], state[n:2 * n], t)]
+    k.append(vm(ref, state[:n] + h / 2 * k[0][0], state[n:2 * n] + h / 2 * k[0][1], t + h / 2))
+    k.append(vm(ref, state[:n] + h / 2 * k[1][0], state[n:2 * n] + h / 2 * k[1][1], t + h / 2))
+    k.append(vm(ref, state[:n] + h * k[2][0], state[n:2 * n] + h * k[2][1], t + h))
+    qm = state[:n] + h / 6 * (k[0][0] + 2 * k[1][0] + 2 * k[2][0] + k[3][0])
+    assert_close(nxt[:n], qm)
+
+
+# --- compiled simulation == VM simulation ------------------------------------------------------
+
+
+@pytest.mark.parametrize("rule_base", ["grid", "per-joint"])
+def test_compiled_backends_equal_vm(paper_dynamics, rule_base, monkeypatch):
+    config = paper_config(rule_base=rule_base)
+    cl = build_closed_loop(config, paper_dynamics)
+    rng = np.random.default_rng(0)
+    theta0 = np.concatenate(
+        [np.concatenate([rng.uniform(-10, 10, cl.controller.rules),
+                         rng.uniform(0.02, 0.09, cl.controller.rules + 1)]) for _ in range(2)]
+    )
+    x0 = initial_state(cl, theta0)
+    noise = rng.uniform(-0.05, 0.05, (40, 4))  # noise held per 1 ms period, 4 steps each
+    runs = {
+        b: simulate(cl, x0, 0.04, 2.5e-4, noise_samples=noise, output_every=2, backend=b,
+                    progress=False)
+        for b in ("vm", "integrator", "driver")
+    }
+    # chunks of 6 steps: a chunk boundary inside an output interval and a noise period
+    monkeypatch.setattr(backends, "DRIVER_CHUNK_STEPS", 6)
+    runs["driver-chunked"] = simulate(cl, x0, 0.04, 2.5e-4, noise_samples=noise,
+                                      output_every=2, backend="driver", progress=False)
+    ref = runs["vm"]
+    for b in ("integrator", "driver", "driver-chunked"):
+        tr = runs[b]
+        for field in ("t", "q", "qd", "qM", "qdM", "tau", "ghat", "vartheta", "x_final"):
+            assert getattr(tr, field).shape == getattr(ref, field).shape, field
+            assert_close(getattr(tr, field), getattr(ref, field), 1e-12)
+        assert tr.box_violation_max == pytest.approx(ref.box_violation_max, abs=1e-12)
+
+
+def test_integrator_backend_refuses_a_state_it_cannot_set_up():
+    class Huge:
+        n_x = backends.INTEGRATOR_MAX_STATES + 1
+
+    with pytest.raises(ValueError, match="use backend='driver'"):
+        backends.run_integrator(Huge(), None, False)
