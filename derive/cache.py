@@ -1,7 +1,8 @@
 """On-disk cache of derived models.
 
-Key: SHA-256 of the arm's canonical JSON, the package version and the model format, so an
-edited arm or a new release never reuses an old entry. Entry: one file ``<key>.json``
+Key: SHA-256 of the arm's canonical JSON, the package version, the derivation code and the
+model format, so an edited arm, a new release or an edited derivation never reuses an old
+entry. Entry: one file ``<key>.json``
 holding a SHA-256 checksum line and the JSON payload. Writes go to a unique temporary file
 in the same directory followed by ``os.replace`` (atomic on POSIX), so a reader sees either
 no entry or a complete one, and two processes deriving the same arm at once each write a
@@ -12,6 +13,7 @@ key or structure does not match is treated as a miss: the entry is rebuilt, neve
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -42,10 +44,22 @@ def default_cache_dir() -> Path:
     return Path.home() / ".cache" / "rmfc-codegen" / "derive"
 
 
+@functools.cache
+def derivation_code_hash() -> str:
+    """Hash of the code that turns an arm into a model: an edited derivation in a development
+    checkout (same package version) must not be served a model the old code derived."""
+    here = Path(__file__).parent
+    digest = hashlib.sha256()
+    for name in ("arm.py", "derivation.py", "model.py"):
+        digest.update((here / name).read_bytes())
+    return digest.hexdigest()
+
+
 def arm_key(arm: Arm) -> str:
     """Content hash of the arm (names included: they appear in generated source)."""
     blob = json.dumps({"arm": arm_to_mapping(arm), "version": package_version(),
-                       "format": FORMAT}, sort_keys=True, separators=(",", ":"))
+                       "code": derivation_code_hash(), "format": FORMAT},
+                      sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
