@@ -10,7 +10,9 @@ ratio. Each is the best of `--repeats` runs over `--steps` steps:
 - C via cffi: NAME_step called from a Python loop (what sampled.HostController pays);
 - CasADi VM: the step folded over the steps with `mapaccum` in one call, so that neither
   Python nor the numpy -> DM conversion of the 2.5k-entry state is counted.
-Target: n = 2 full grid, under 20 us per step in double (C native).
+Target: n = 2 full grid, under 20 us per step in double (C native). Also printed: the
+work array of the exported C against CasADi's VM figure for sampled_step, and sizeof the
+controller state on a 32-bit target.
 """
 
 from __future__ import annotations
@@ -151,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
         " | VM / C -O2 |"
     )
     print("|---|---|---|---|---|---|")
+    step = export.sampled_step(controller, export.DEFAULT_SAMPLE_TIME)
+    sizes = []
     for precision in export.PRECISIONS:
         opts = export.ExportOptions(prefix=PREFIX, precision=precision, rule_base=args.rule_base)
         files = export.export_package(arm, export.PAPER_ARM_NAME, opts)
@@ -158,6 +162,16 @@ def main(argv: list[str] | None = None) -> int:
         fast = native_us(files, args.steps, args.repeats, ("-O3", "-march=native"))
         via = cffi_us(files, min(args.steps, 5000), args.repeats)
         print(f"| {precision} | {nat:.2f} | {fast:.2f} | {via:.2f} | {vm:.2f} | {vm / nat:.1f} |")
+        data = export.package_data(arm, export.PAPER_ARM_NAME, opts)
+        sizes.append(
+            f"| {precision} | {data.sz_w} | {int(step.sz_w())} | {export.state_bytes(data)} |"
+        )
+    print(
+        "\n| precision | C work (reals) | CasADi VM work of sampled_step (reals) |"
+        " NAME_state (bytes, 32-bit) |"
+    )
+    print("|---|---|---|---|")
+    print("\n".join(sizes))
     return 0
 
 

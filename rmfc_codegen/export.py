@@ -2,10 +2,12 @@
 
 The controller runs as firmware runs it: once per sample period Ts the caller passes the
 measurement (qbar, qdbar) and the time t; `NAME_step` returns the torque for the period and
-advances the controller's own state z = [qM; qdM; theta; vartheta] to t + Ts. The step is one
-CasADi MX Function (`sampled_step`), code-generated once and post-processed into a C99 package
-with no malloc, no mutable globals (every work array lives in the caller's NAME_state) and
-nothing from libc beyond <math.h>.
+advances the controller's own state z = [qM; qdM; theta; vartheta] to t + Ts. The step is
+`sampled_step` (the controller's own Functions composed: the reference of the tests and of
+`rmfc sampled --controller casadi`), and the C is generated from `embedded_step`, the same
+operations laid out for a small work array (same bits, tested); CasADi's C is post-processed
+into a C99 package with no malloc, no mutable globals (every work array lives in the caller's
+NAME_state, its slots packed by live range, `pack_work`) and nothing from libc beyond <math.h>.
 
 Integration scheme over one period, measurement and torque held (zero-order hold):
 - tau = control(xbar, qM, qdM, theta, vartheta, t) from the start-of-period state (eq. 15);
@@ -34,7 +36,9 @@ import casadi as ca
 import numpy as np
 
 import rmfc_codegen
+from rmfc_codegen.build import projection
 from rmfc_codegen.config import RULE_BASES, RMFCConfig, paper_config
+from rmfc_codegen.fuzzy import firing_strengths, phi_term
 
 DEFAULT_SAMPLE_TIME = 1e-3  # s: the paper's integration step and noise period
 DEFAULT_PREFIX = "rmfc"
@@ -143,9 +147,10 @@ def state_size(controller: object) -> int:
 def sampled_step(controller: object, sample_time: float) -> ca.Function:
     """step(z, xbar, t, theta0) -> (z_next, tau) over one sample period (module docstring).
 
-    Built from the controller's public Functions, inlined into one flat MX graph so that the
-    generated C is a single kernel; `cse` merges the firing strengths that control and
-    adaptation both compute, so a step evaluates them once.
+    Built from the controller's public Functions (control, adaptation, reference), inlined
+    into one flat MX graph; `cse` merges the firing strengths that control and adaptation
+    both compute. This is the reference step; the exported C comes from `embedded_step`
+    (its work array: 1.5k reals at N = 625 instead of this graph's 14k).
     """
     n, n_th = controller.n, controller.n * controller.n_theta
     z = ca.MX.sym("z", state_size(controller))
@@ -189,6 +194,183 @@ def rk4_reference(
     qm_next = qm + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
     qdm_next = qdm + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
     return qm_next, qdm_next
+
+
+# --- the embedded step: the same equations, laid out for a small work array -------------------
+
+MAX_CHUNK = 8  # rules per call of the parameter-update kernel (straight-line SX code)
+
+
+@dataclass(frozen=True, eq=False)
+class EmbeddedStep:
+    """The step as the firmware runs it: `function(z, xbar, t, theta0) -> (tau, seg_0, ..)`.
+
+    Output 0 is tau; output k >= 1 is the slice `segments[k - 1] = (start, length)` of
+    z_next, written by the kernel straight into NAME_state.z_next (the segments cover z
+    once). `functions`: every CasADi Function the step calls, by name.
+    """
+
+    function: ca.Function
+    segments: tuple[tuple[int, int], ...]
+    functions: dict[str, ca.Function]
+
+
+def chunk_size(rules: int) -> int:
+    """Rules per call of the parameter-update kernel: the largest divisor of N up to
+    MAX_CHUNK (N = 625 or 25 -> 5, 81 -> 3), so that the map covers the rules exactly.
+
+    The kernel is straight-line SX code on k rules (about 16 operations each), so the
+    compiler keeps a chunk in registers: 5 measured fastest per byte of flash (gcc -O2,
+    paper arm: k = 5 11.9 us and +4 kB Cortex-M4 text; k = 25 11.2 us and +20 kB; an MX
+    kernel of vector passes on 25 rules 24.9 us)."""
+    return max(d for d in range(1, min(rules, MAX_CHUNK) + 1) if rules % d == 0)
+
+
+def parameter_update(
+    v: ca.MX, v0: ca.MX, m: ca.MX, a: ca.MX, b: ca.MX, box: tuple[float, float], ad, ts: float
+) -> ca.MX:
+    """v + Ts * proj(m a - b (v - v0)): forward Euler of one block of theta.
+
+    This is `build.adaptation_law`'s raw_beta / raw_omega with its scalar gains hoisted
+    (a = gate s_i / r, b = gate sigma1 / r; for omega a = gate tau_i s_i / r, m = [mu; 1]),
+    then `build.projection` and theta + Ts theta_dot: the same operations in the same order,
+    so the same bits (tests/test_export.py checks it against `sampled_step`)."""
+    raw = m * a - b * (v - v0)
+    return v + ts * projection(v, raw, box[0], box[1], ad.eps_theta)
+
+
+class _BlockKernels:
+    """One switch per parameter box: if the joint adapts (gate 1), the chunked update
+    mapped over the rules, else a copy (inside the dead zone the update is exactly theta,
+    `dead_zone`), so a joint in its dead zone costs a copy instead of ~15 passes."""
+
+    def __init__(self, rules: int, ad, ts: float):
+        self.rules, self.ad, self.ts = rules, ad, ts
+        self.k = chunk_size(rules)
+        self.functions: dict[str, ca.Function] = {}
+        self._switch: dict[tuple[float, float], ca.Function] = {}
+
+    def _make(self, box: tuple[float, float]) -> ca.Function:
+        j, k, count = len(self._switch), self.k, self.rules // self.k
+        v, v0, m = (ca.SX.sym(name, k) for name in ("v", "v0", "m"))
+        a, b = ca.SX.sym("a"), ca.SX.sym("b")
+        new = parameter_update(v, v0, m, a, b, box, self.ad, self.ts)
+        update = ca.Function(f"theta_update{j}", [v, v0, m, a, b], [new])
+        keep = ca.Function(f"theta_keep{j}", [v, v0, m, a, b], [v])
+        self.functions.update({update.name(): update, keep.name(): keep})
+        if count > 1:  # serial map: a C loop over the chunks, each call on k rules
+            update, keep = update.map(count, "serial"), keep.map(count, "serial")
+            self.functions.update({update.name(): update, keep.name(): keep})
+        switch = ca.Function.if_else(f"theta_block{j}", update, keep)
+        self.functions[switch.name()] = switch
+        return switch
+
+    def __call__(self, gate, v, v0, m, a, b, box: tuple[float, float]) -> ca.MX:
+        """The updated block (k x N/k, column-major = rule order) of v (N entries)."""
+        if box not in self._switch:
+            self._switch[box] = self._make(box)
+        count = self.rules // self.k
+        rep = (lambda x: ca.repmat(x, 1, count)) if count > 1 else (lambda x: x)
+        v, v0 = as_chunks(v, self.k), as_chunks(v0, self.k)
+        return self._switch[box](gate, v, v0, m, rep(a), rep(b))
+
+
+def as_chunks(x: ca.MX, k: int) -> ca.MX:
+    """A column of N entries as a k x N/k matrix (same memory order; free in generated C)."""
+    return ca.reshape(x, k, x.numel() // k)
+
+
+def embedded_step(controller: object, sample_time: float) -> EmbeddedStep:
+    """The step of `sampled_step`, formulated for a small work array (docs/export.md).
+
+    Same equations, same floating-point operations in the same order (so the same bits as
+    `sampled_step`, checked by the tests), but: the firing strengths are one N-vector held
+    as a k x N/k matrix and never copied ([mu; 1] is not formed: ghat_i = omega_i[:N] . mu +
+    omega_i[N]); theta advances block by block through a small kernel mapped over chunks of
+    k rules, each block written straight into z_next, so no N-vector of the adaptation
+    law is live beyond one chunk; a joint inside its dead zone skips its update (a copy).
+    """
+    from rmfc_codegen import build
+
+    config, n, rules = controller.config, controller.n, controller.rules
+    n_th, ad, ts = controller.n_theta, config.adaptation, float(sample_time)
+    z = ca.MX.sym("z", state_size(controller))
+    xbar = ca.MX.sym("xbar", 2 * n)
+    t = ca.MX.sym("t")
+    theta0 = ca.MX.sym("theta0", n * n_th)
+    qm, qdm = z[:n], z[n : 2 * n]
+    theta, vartheta = z[2 * n : 2 * n + n * n_th], z[2 * n + n * n_th :]
+    qbar, qdbar = xbar[:n], xbar[n:]
+    k = chunk_size(rules)
+
+    def beta(x, i):
+        return x[i * n_th : i * n_th + rules]
+
+    def omega(x, i):  # the N rule entries of omega_i; entry N (the always-firing rule) apart
+        return x[i * n_th + rules : (i + 1) * n_th - 1]
+
+    def omega_last(x, i):
+        return x[(i + 1) * n_th - 1]
+
+    # build.controller_terms, with mu as a k x N/k matrix (a reshape of the Kronecker
+    # product, no copy); dot and norm_1 run over the nonzeros in memory order either way.
+    mu = [as_chunks(m, k) for m in firing_strengths(xbar, config.labels, controller.rule_base)]
+    phis = [phi_term(m) for m in mu]
+    phi = ca.vertcat(*phis) if not controller.rule_base.shared else ca.repmat(phis[0], n, 1)
+    s = build.sliding_variable(qbar - qm, qdbar - qdm, controller.P)
+    varphi = ca.tanh(s * phi / ad.eps)
+    ell = build.synthesis_input(qbar, qdbar, t, config.reference)
+    fhat = ca.vertcat(*[ca.dot(as_chunks(beta(theta, i), k), mu[i]) for i in range(n)])
+    ghat = ca.vertcat(
+        *[ca.dot(as_chunks(omega(theta, i), k), mu[i]) + omega_last(theta, i) for i in range(n)]
+    )
+    tau = build.control_law(ell, fhat, ghat, varphi * vartheta, phi)
+
+    # build.adaptation_law, gains first, then block by block.
+    blocks = _BlockKernels(rules, ad, ts)
+    outputs = [tau]
+    segments: list[tuple[int, int]] = []
+    vartheta_next = []
+    for i in range(n):
+        s_i, tau_i = s[i], tau[i]
+        gate = build.dead_zone(s_i, ad.d0[i])
+        a_beta, b_beta = gate * s_i / ad.r_beta[i], gate * ad.sigma1 / ad.r_beta[i]
+        a_omega = gate * tau_i * s_i / ad.r_omega[i]
+        b_omega = gate * ad.sigma1 / ad.r_omega[i]
+        beta_box = (-ad.beta_max[i], ad.beta_max[i])
+        omega_box = (ad.omega_min[i], ad.omega_max[i])
+        start = 2 * n + i * n_th
+        outputs.append(
+            blocks(gate, beta(theta, i), beta(theta0, i), mu[i], a_beta, b_beta, beta_box)
+        )
+        outputs.append(
+            blocks(gate, omega(theta, i), omega(theta0, i), mu[i], a_omega, b_omega, omega_box)
+        )
+        outputs.append(
+            parameter_update(
+                omega_last(theta, i),
+                omega_last(theta0, i),
+                1.0,
+                a_omega,
+                b_omega,
+                omega_box,
+                ad,
+                ts,
+            )
+        )
+        segments += [(start, rules), (start + rules, rules), (start + 2 * rules, 1)]
+        raw_vartheta = (
+            gate * (phi[i] * varphi[i] * s_i - ad.sigma2 * (vartheta[i] - ad.vartheta0[i]))
+        ) / ad.r_vartheta[i]
+        vartheta_dot = build.projection(
+            vartheta[i], raw_vartheta, -ad.vartheta_max[i], ad.vartheta_max[i], ad.eps_theta
+        )
+        vartheta_next.append(vartheta[i] + ts * vartheta_dot)
+    qm_next, qdm_next = rk4_reference(controller.reference, qm, qdm, t, ts)
+    outputs += [ca.vertcat(*vartheta_next), qm_next, qdm_next]
+    segments += [(2 * n + n * n_th, n), (0, n), (n, n)]
+    function = ca.Function("step", [z, xbar, t, theta0], outputs, {"cse": True})
+    return EmbeddedStep(function, tuple(segments), blocks.functions)
 
 
 def initial_z(controller: object, theta0: np.ndarray) -> np.ndarray:
@@ -332,18 +514,40 @@ def kernel_fixups(text: str) -> str:
       inputs with a zero table as long as the largest input (10 kB of Cortex-M4 flash at
       n = 2, codegen-facts); NAME_step always passes every input, so the guard goes and the
       table is no longer referenced (casadi_kernel checks that).
+    - A switch's `arg[k] ? casadi_to_int(*arg[k]) : 0` becomes `(casadi_int)(*arg[k])`, and
+      a one-entry pointer loop into a scalar local becomes an assignment (cppcheck).
     - Parameters the kernel does not use get a `(void)` cast (CasADi's output warns under
       -Wextra on iw, w and mem).
     """
     text = re.sub(
         r"arg\[(\d+)\]\s*\?\s*(arg\[\1\](?:\[\d+\])?)\s*:\s*(?:casadi_zeros|0)\b", r"\2", text
     )
+    # A switch's condition (casadi_to_int is a macro of the dropped CasADi preamble).
+    text = re.sub(
+        r"arg\[(\d+)\]\s*\?\s*casadi_to_int\(\*arg\[\1\]\)\s*:\s*0\b",
+        r"(casadi_int)(*arg[\1])",
+        text,
+    )
+    text = re.sub(_ONE_ENTRY_COPY, _one_entry_assignment, text)
     head, brace, body = text.partition("{")
     params = re.findall(r"(\w+)\s*[,)]", head)
     unused = [p for p in params if not re.search(rf"\b{p}\b", body)]
     if unused:
         body = "\n  " + " ".join(f"(void){p};" for p in unused) + body
     return head + brace + body
+
+
+# CasADi reads one entry of a vector into a scalar local through a pointer loop; cppcheck
+# takes the local for uninitialised (uninitvar, a false positive): write it as the assignment.
+_ONE_ENTRY_COPY = re.compile(
+    r"for \(rr=\(&(w\d+)\), cs=(\w+)\+(\d+); cs!=\2\+(\d+); cs\+=1\) \*rr\+\+ = \*cs;"
+)
+
+
+def _one_entry_assignment(m: re.Match) -> str:
+    if int(m.group(4)) != int(m.group(3)) + 1:
+        return m.group(0)
+    return f"{m.group(1)} = {m.group(2)}[{m.group(3)}];"
 
 
 def make_static(text: str) -> str:
@@ -385,8 +589,9 @@ def _next_text(tokens: Sequence[Token], k: int) -> str | None:
     return None
 
 
-def casadi_kernel(step: ca.Function) -> tuple[str, str]:
-    """(C definitions, kernel name) of `step`, reduced to what its evaluation needs.
+def casadi_kernel(step: ca.Function) -> tuple[str, str, int]:
+    """(C definitions, kernel name, reals of work) of `step`, reduced to what its
+    evaluation needs (the work as `pack_work` lays it out).
 
     Generated in double with `int` indices; the API wrappers, the checkout/release
     bookkeeping, the sparsity tables and the zero table are dropped, and every kept
@@ -394,7 +599,7 @@ def casadi_kernel(step: ca.Function) -> tuple[str, str]:
     """
     cg = ca.CodeGenerator(
         "rmfc_kernel",
-        {"with_header": False, "casadi_int": "int", "casadi_real": "double", "verbose": False},
+        {"with_header": False, "casadi_int": "int", "casadi_real": "double", "verbose": True},
     )
     cg.add(step)
     items = split_top_level(tokenize(cg.dump()))
@@ -405,8 +610,16 @@ def casadi_kernel(step: ca.Function) -> tuple[str, str]:
     if len(kernels) != 1:
         raise ExportError(f"wrapper {step.name()!r} calls {kernels}, expected one kernel")
     kernel = kernels[0]
-    # Fix the kernels first: their NULL guards are what references the zero table.
+    # Fix the kernels first: their NULL guards are what references the zero table. The
+    # step's kernel gets its work slots packed (its `/* #k */` instruction comments, from
+    # verbose, tell which statements use which slot); then every comment goes.
     items = [_fixed_item(it) for it in items]
+    sz_w = int(step.sz_w())
+    for k, it in enumerate(items):
+        if it.is_function and it.name == kernel:
+            text, sz_w = pack_work(step, render(it.tokens))
+            items[k] = _make_item(tokenize(text), is_pp=False, is_function=True)
+    items = [_uncommented(it) if it.is_function else it for it in items]
     parts = [
         make_static(render(it.tokens).strip() if _is_kernel(it) else _annotate_helper(it))
         for it in reachable_items(items, [kernel])
@@ -419,7 +632,132 @@ def casadi_kernel(step: ca.Function) -> tuple[str, str]:
     missing = sorted((left & macros) - {"casadi_real", "casadi_int"} - _prefix_macros(items))
     if missing:
         raise ExportError(f"the kernel uses CasADi macros {missing}: not supported")
-    return code, kernel
+    return code, kernel, sz_w
+
+
+def _uncommented(item: TopItem) -> TopItem:
+    """A function without its comments (and without the lines that held only a comment)."""
+    text = render(tok for tok in item.tokens if tok.kind != "comment")
+    text = "\n".join(line for line in text.split("\n") if line.strip())
+    return _make_item(tokenize(text), is_pp=False, is_function=True)
+
+
+_SLOT = re.compile(r"\*w(\d+)=w\+(\d+)")  # a vector slot's declaration in a CasADi kernel
+
+
+def pack_work(step: ca.Function, kernel_text: str) -> tuple[str, int]:
+    """(kernel text with its work slots re-placed, reals of `w` the kernel then uses).
+
+    `step.sz_w()` is the virtual machine's figure. The generated C differs in two ways:
+    it reads inputs and their slices in place (`wr` pointers), and the VM's slots of those
+    slices are later recycled for real vectors, so a kernel's vector slots (declared
+    `*wNN=w+OFFSET`) sit in a VM layout with holes and keep apart vectors that are never
+    live together in C. Here each slot's live range is read off the kernel itself (the
+    statements between the `/* #k */` comments of verbose output are instruction k), its
+    size from the instruction list, and the slots are placed first-fit above the scratch
+    of called kernels (`w` itself, below the lowest slot), two slots sharing memory only
+    if their live ranges do not overlap. Anything unexpected leaves the text as it is and
+    returns a safe size (the slots' extent, else sz_w). tests/test_export.py runs the
+    example under AddressSanitizer and compares every step with the CasADi VM.
+    """
+    sz_w = int(step.sz_w())
+    slots = {int(a): int(b) for a, b in _SLOT.findall(kernel_text)}
+    head, brace, body = _SLOT.sub("", kernel_text).partition("{")
+    decl_end = body.find("/* #0:")
+    bare = len(re.findall(r"\bw\b", body))
+    passed = len(re.findall(r"\bcasadi_f\d+\([^()]*\bw\b[^()]*\)", body))
+    if not slots or bare != passed or "casadi_real* w" not in head or decl_end < 0:
+        return kernel_text, sz_w
+    sizes = _slot_sizes(step)
+    if any(index not in sizes for index in slots):
+        return kernel_text, sz_w
+    extent = min(sz_w, max(offset + sizes[index] for index, offset in slots.items()))
+    # The statements between the `/* #k */` comments are instruction k: each must name
+    # only slots that instruction k reads or writes (else the layout is not understood).
+    pieces = re.split(r"/\* #(\d+): .*? \*/", body[decl_end:])
+    touched = _slot_uses(step)
+    named: dict[int, set[int]] = {}  # instruction -> the slots its C statements name
+    for number, code in zip(pieces[1::2], pieces[2::2], strict=True):
+        k = int(number)
+        named[k] = {int(x) for x in re.findall(r"\bw(\d+)\b", code)} & set(slots)
+        if not named[k] <= touched.get(k, set()):  # (other wNN are scalar locals)
+            return kernel_text, extent
+    ranges = _live_ranges(step, named)
+    for index in set(slots) - set(ranges):  # declared but never named: keep it apart
+        ranges[index] = [(0, step.n_instructions())]
+    base = min(slots.values())  # the scratch of called kernels lies below
+    placed: list[tuple[int, int, list[tuple[int, int]]]] = []  # (offset, size, ranges)
+    new_offset: dict[int, int] = {}
+    for index in sorted(slots, key=lambda i: (ranges[i][0][0], i)):
+        size, mine = sizes[index], ranges[index]
+        clashes = [
+            (o, sz)
+            for o, sz, theirs in placed
+            if any(a <= d and c <= b for a, b in mine for c, d in theirs)
+        ]
+        offset = base
+        while any(offset < o + sz and o < offset + size for o, sz in clashes):
+            offset = min(o + sz for o, sz in clashes if o + sz > offset)
+        placed.append((offset, size, mine))
+        new_offset[index] = offset
+    need = max(o + sz for o, sz, _ in placed)
+    if need >= extent:
+        return kernel_text, extent
+    text = _SLOT.sub(lambda m: f"*w{m.group(1)}=w+{new_offset[int(m.group(1))]}", kernel_text)
+    return text, need
+
+
+def _slot_uses(step: ca.Function) -> dict[int, set[int]]:
+    """Instruction -> the work slots it reads or writes."""
+    out: dict[int, set[int]] = {}
+    for k in range(step.n_instructions()):
+        op = step.instruction_id(k)
+        reads = [] if op == ca.OP_INPUT else step.instruction_input(k)
+        writes = [] if op == ca.OP_OUTPUT else step.instruction_output(k)
+        out[k] = {i for i in (*reads, *writes) if i >= 0}
+    return out
+
+
+def _live_ranges(step: ca.Function, named: dict[int, set[int]]) -> dict[int, list[tuple[int, int]]]:
+    """Slot -> the instruction ranges over which it holds a value in C: a range opens where
+    an instruction writes the slot without reading it and closes at its last reader,
+    counting only the instructions whose C names the slot (`named`; a VM slot that holds
+    an input slice is a `wr` pointer in C, no storage)."""
+    slots = set().union(*named.values()) if named else set()
+    ranges: dict[int, list[tuple[int, int]]] = {}
+    for k in range(step.n_instructions()):
+        op = step.instruction_id(k)
+        reads = set() if op == ca.OP_INPUT else set(step.instruction_input(k))
+        writes = set() if op == ca.OP_OUTPUT else set(step.instruction_output(k))
+        for i in (reads | writes) & named.get(k, set()):
+            if i in writes and i not in reads or i not in ranges:
+                ranges.setdefault(i, []).append((k, k))
+            else:
+                ranges[i][-1] = (ranges[i][-1][0], k)
+    for i in slots - set(ranges):  # pragma: no cover - every named slot got a range
+        ranges[i] = [(0, step.n_instructions())]
+    return ranges
+
+
+def _slot_sizes(step: ca.Function) -> dict[int, int]:
+    """Work index -> the largest number of nonzeros any instruction of `step` keeps there."""
+    sizes: dict[int, int] = {}
+    for k in range(step.n_instructions()):
+        op = step.instruction_id(k)
+        if op == ca.OP_OUTPUT:
+            continue
+        if op == ca.OP_INPUT:
+            nnz = [step.nnz_in(step.instruction_input(k)[0])]
+        elif op == ca.OP_CALL:
+            fn = step.instruction_MX(k).which_function()
+            nnz = [fn.nnz_out(j) for j in range(fn.n_out())]
+        else:
+            mx = step.instruction_MX(k)
+            nnz = [mx.get_output(j).nnz() for j in range(mx.n_out())]
+        for index, size in zip(step.instruction_output(k), nnz, strict=False):
+            if index >= 0:
+                sizes[index] = max(sizes.get(index, 0), size)
+    return sizes
 
 
 def _is_kernel(item: TopItem) -> bool:
@@ -490,6 +828,7 @@ class PackageData:
     sz_w: int
     kernel_code: str
     kernel_name: str
+    segments: tuple[tuple[int, int], ...]  # z_next slice of each kernel output after tau
     theta0: tuple[float, ...]
     vartheta0: tuple[float, ...]
     q0: tuple[float, ...]
@@ -556,8 +895,9 @@ def package_data(arm: object, arm_name: str, options: ExportOptions) -> PackageD
     config = config_for(arm, options)
     controller = build_controller(config)
     theta0 = make_theta0(arm, config, options)
-    step = sampled_step(controller, float(options.sample_time))
-    code, kernel = casadi_kernel(step)
+    embedded = embedded_step(controller, float(options.sample_time))
+    step = embedded.function
+    code, kernel, sz_w = casadi_kernel(step)
     if options.precision == "float":
         code = to_single_precision(code)
     return PackageData(
@@ -569,9 +909,10 @@ def package_data(arm: object, arm_name: str, options: ExportOptions) -> PackageD
         sz_arg=int(step.sz_arg()),
         sz_res=int(step.sz_res()),
         sz_iw=int(step.sz_iw()),
-        sz_w=int(step.sz_w()),
+        sz_w=sz_w,
         kernel_code=code,
         kernel_name=kernel,
+        segments=embedded.segments,
         theta0=tuple(float(v) for v in theta0),
         vartheta0=tuple(float(v) for v in config.adaptation.vartheta0),
         q0=tuple(float(v) for v in config.reference.q0),
@@ -652,7 +993,7 @@ def render_header(d: PackageData) -> str:
 #define {up}_SZ_ARG {d.sz_arg} /* CasADi argument pointers (on the stack) */
 #define {up}_SZ_RES {d.sz_res} /* CasADi result pointers (on the stack) */
 #define {up}_SZ_IW {d.sz_iw} /* CasADi integer work (in the state) */
-#define {up}_SZ_W {d.sz_w} /* CasADi real work (in the state) */
+#define {up}_SZ_W {d.sz_w} /* CasADi real work (in the state), slots packed by rmfc-codegen */
 
 /* Status codes of {p}_init and {p}_step. On any error of {p}_step, tau_out holds
  * zeros (the safe torque) and the controller state z is exactly as before the call. */
@@ -708,6 +1049,10 @@ def render_source(d: PackageData) -> str:
         else ""
     )
     single = "; single precision" if prec == "float" else ""
+    res_lines = "".join(
+        f"    res[{k + 1}] = state->z_next + {start}; /* {length} entries */\n"
+        for k, (start, length) in enumerate(d.segments)
+    )
     return f"""/* {p}.c: the RMFC step, generated by rmfc-codegen {rmfc_codegen.__version__} with \
 CasADi {ca.__version__}.
  * Do not edit: regenerate with {d.command}
@@ -721,7 +1066,7 @@ CasADi {ca.__version__}.
 typedef {p}_real casadi_real;
 typedef int casadi_int;
 
-/* ---- CasADi {ca.__version__} code of step(z, xbar, t, theta0) -> (z_next, tau), reduced
+/* ---- CasADi {ca.__version__} code of step(z, xbar, t, theta0) -> (tau, z_next in slices), reduced
  * to the kernel and the helpers it calls{single} ---- */
 
 {d.kernel_code}
@@ -814,9 +1159,8 @@ int {p}_step({p}_state *state, const {p}_real qbar[], const {p}_real qdbar[], {p
     arg[1] = xbar;
     arg[2] = &t;
     arg[3] = state->theta0;
-    res[0] = state->z_next;
-    res[1] = tau;
-    if ({d.kernel_name}(arg, res, {iw_arg}, state->w, 0) != 0) {{
+    res[0] = tau;
+{res_lines}    if ({d.kernel_name}(arg, res, {iw_arg}, state->w, 0) != 0) {{
         return {up}_ERR_NONFINITE;
     }}
     /* Commit only a finite result, so that a bad sample never corrupts the controller. */
@@ -1001,14 +1345,16 @@ byte-identical.
    same firing strengths, s and tau as the torque.
 
 ## Building
-C99 and `-lm`, no other dependency. `make` uses `-O2`; `-O3` lets GCC vectorise the
-rule loops (add `-march=native` on a host), which roughly halves the step time on x86-64.
+C99 and `-lm`, no other dependency. `make` uses `-O2`; `-O3 -march=native` on a host
+gains about a quarter on x86-64 (benchmarks/export_step.py of rmfc-codegen).
 Copy loops may become `memcpy`/`memset` calls under GCC (which requires them even when
 freestanding); `-fno-tree-loop-distribute-patterns` avoids that.
 
 ## Sizes
-State z: {d.n_z} reals; CasADi work: {d.sz_w} reals and {d.sz_iw} ints (inside the state);
-theta0: {d.n_theta} reals (flash); stack: {d.sz_arg + d.sz_res} pointers and {3 * d.n} reals.
+State z: {d.n_z} reals, and as many for the scratch z_next; CasADi work: {d.sz_w} reals and
+{d.sz_iw} ints (inside the state: the firing strengths, one block of parameters and a few
+short vectors, slots shared by live range); theta0: {d.n_theta} reals (flash); stack:
+{d.sz_arg + d.sz_res} pointers and {3 * d.n} reals.
 """
 
 

@@ -359,7 +359,129 @@ def test_qemu_arm_matches_host(package_dir, precision):
     np.testing.assert_allclose(on_arm, on_host, rtol=0, atol=tol * scale)
 
 
+def test_cmake_build_matches_make(package_dir, precision):
+    """The package's CMakeLists.txt configures and builds with the host gcc, and its example
+    prints what the Makefile build's example prints."""
+    cmake, make, gcc = need("cmake"), need("make"), need("gcc")
+    build = package_dir / "cmake-build"
+    sh(
+        cmake,
+        "-S",
+        str(package_dir),
+        "-B",
+        str(build),
+        f"-DCMAKE_C_COMPILER={gcc}",
+        "-DCMAKE_BUILD_TYPE=Release",
+    )
+    sh(cmake, "--build", str(build))
+    assert (build / f"lib{PREFIX}.a").is_file()
+    by_cmake = _example_output(sh(str(build / f"{PREFIX}_example")))
+    sh(make, "-C", str(package_dir), f"CC={gcc}", "example")
+    by_make = _example_output(sh(str(package_dir / "example")))
+    tol = 1e-12 if precision == "double" else 1e-5
+    np.testing.assert_allclose(by_cmake, by_make, rtol=0, atol=tol * np.abs(by_make).max())
+
+
+def test_work_array_is_large_enough(package_dir, precision):
+    """The work array NAME_SZ_W is what export.pack_work computed, far below CasADi's VM
+    figure: the example under AddressSanitizer (the state is a static object with redzones
+    after it, w its last member) runs clean and prints what the plain build prints."""
+    gcc = need("gcc")
+    hdr = (package_dir / f"{PREFIX}.h").read_text()
+    sz_w = int(re.search(r"_SZ_W (\d+)", hdr).group(1))
+    assert sz_w < 3 * 625, sz_w  # mu, one block and small vectors (VM: 9.7k)
+    assert re.search(r"_SZ_IW 0 ", hdr) and "    rmfc_paper_real w[RMFC_PAPER_SZ_W];" in hdr
+    asan = ["-fsanitize=address", "-fno-omit-frame-pointer", "-g"]
+    proc = subprocess.run(
+        [gcc, "-std=c99", "-O1", *asan, "example_main.c", f"{PREFIX}.c", "-lm", "-o", "ex_asan"],
+        cwd=package_dir,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    if proc.returncode != 0:
+        if os.environ.get("CI"):
+            pytest.fail(f"gcc -fsanitize=address fails in CI:\n{proc.stderr}")
+        pytest.skip(f"no AddressSanitizer runtime: {proc.stderr[-200:]}")
+    checked = _example_output(sh(str(package_dir / "ex_asan")))
+    sh(
+        gcc,
+        "-std=c99",
+        "-O2",
+        "example_main.c",
+        f"{PREFIX}.c",
+        "-lm",
+        "-o",
+        "ex_plain",
+        cwd=package_dir,
+    )
+    np.testing.assert_array_equal(checked, _example_output(sh(str(package_dir / "ex_plain"))))
+
+
 # --- the exported controller on this machine ---------------------------------------------
+
+
+def _state_cases(controller, theta0, rng):
+    """(z, xbar, t) cases for the step: inside and outside the dead zone per joint, and
+    parameters on and past the box walls (the projection active)."""
+    config = controller.config
+    ad, n, n_th, rules = config.adaptation, controller.n, controller.n_theta, controller.rules
+    z0 = export.initial_z(controller, theta0)
+    cases = []
+    for k in range(12):
+        z = z0 + rng.normal(0, 0.01, z0.size)
+        if k % 3 == 2:  # push some parameters past their walls, both ways
+            m = min(20, rules // 4)
+            for i in range(n):
+                beta, omega = 2 * n + i * n_th, 2 * n + i * n_th + rules
+                z[beta : beta + 2 * m : 2] = ad.beta_max[i] + rng.uniform(-0.002, 0.008, m)
+                z[omega : omega + 2 * m : 2] = ad.omega_min[i] + rng.uniform(-0.008, 0.002, m)
+                z[omega + 2 * m + 1 : omega + 4 * m + 1 : 2] = ad.omega_max[i] + 0.003
+            z[-n:] = np.array(ad.vartheta_max) + 0.002
+        xbar = z[: 2 * n].copy()  # the reference's own state: s = 0, every joint in its zone
+        if k % 4:  # joint k % n (or all) out of its dead zone
+            joints = range(n) if k % 4 == 3 else [k % n]
+            for i in joints:
+                xbar[i] += rng.normal(0, 0.4)
+                xbar[n + i] += rng.normal(0, 0.4)
+        cases.append((z, xbar, rng.uniform(0, 20)))
+    return cases
+
+
+@pytest.mark.parametrize("rule_base", ["grid", "per-joint"])
+def test_embedded_step_equals_sampled_step(rule_base):
+    """export.embedded_step (what the C is generated from: chunked, block by block, dead
+    zone skipped) gives the same bits as export.sampled_step (the controller's own control,
+    adaptation and reference Functions composed), in and out of the dead zone and at the
+    box walls."""
+    config = export.config_for(derive.paper_arm(), ExportOptions(rule_base=rule_base))
+    controller = build_controller(config)
+    theta0 = random_theta0(config, 3)
+    reference = export.sampled_step(controller, TS)
+    embedded = export.embedded_step(controller, TS)
+    covered = np.zeros(export.state_size(controller), dtype=int)
+    for start, length in embedded.segments:
+        covered[start : start + length] += 1
+    assert np.all(covered == 1)
+    gates = set()
+    for z, xbar, t in _state_cases(controller, theta0, np.random.default_rng(7)):
+        z1, tau = (np.asarray(v).ravel() for v in reference(z, xbar, t, theta0))
+        out = [np.asarray(v).ravel(order="F") for v in embedded.function(z, xbar, t, theta0)]
+        got = np.empty_like(z1)
+        for (start, length), part in zip(embedded.segments, out[1:], strict=True):
+            got[start : start + length] = part
+        np.testing.assert_array_equal(out[0], tau)
+        np.testing.assert_array_equal(got, z1)
+        gates.add(
+            tuple(
+                np.not_equal(
+                    z1[2 * controller.n : -controller.n], z[2 * controller.n : -controller.n]
+                )
+                .reshape(controller.n, -1)
+                .any(axis=1)
+            )
+        )
+    assert len(gates) >= 3, gates  # no joint / one joint / both joints adapting
 
 
 def test_first_step_matches_casadi(packages, paper, precision):

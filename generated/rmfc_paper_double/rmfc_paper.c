@@ -10,8 +10,20 @@
 typedef rmfc_paper_real casadi_real;
 typedef int casadi_int;
 
-/* ---- CasADi 3.8.2 code of step(z, xbar, t, theta0) -> (z_next, tau), reduced
+/* ---- CasADi 3.8.2 code of step(z, xbar, t, theta0) -> (tau, z_next in slices), reduced
  * to the kernel and the helpers it calls ---- */
+
+static casadi_real casadi_fabs(casadi_real x) {
+#if __STDC_VERSION__ < 199901L
+  return x>0 ? x : -x;
+#else
+  return fabs(x);
+#endif
+}
+
+static casadi_real casadi_fmax(casadi_real x, casadi_real y) { return x>y ? x : y; }
+
+static casadi_real casadi_fmin(casadi_real x, casadi_real y) { return x<y ? x : y; }
 
 static void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
   /* cppcheck-suppress variableScope ; CasADi helper, kept as written */
@@ -66,19 +78,6 @@ static void casadi_mtimes_dense(const casadi_real* x, casadi_int nrow_x, casadi_
   }
 }
 
-static casadi_real casadi_fabs(casadi_real x) {
-/* Pre-c99 compatibility */
-#if __STDC_VERSION__ < 199901L
-  return x>0 ? x : -x;
-#else
-  return fabs(x);
-#endif
-}
-
-static casadi_real casadi_fmax(casadi_real x, casadi_real y) { return x>y ? x : y; }
-
-static casadi_real casadi_fmin(casadi_real x, casadi_real y) { return x<y ? x : y; }
-
 static casadi_real casadi_dot(casadi_int n, const casadi_real* x, const casadi_real* y) {
   /* cppcheck-suppress variableScope ; CasADi helper, kept as written */
   casadi_int i;
@@ -113,329 +112,914 @@ static const casadi_real casadi_c6[2] = {5., 1.2500000000000000e+00};
 
 static const casadi_real casadi_c7[2] = {10., 3.1250000000000000e+00};
 
-static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  (void)iw; (void)mem;
+static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+  casadi_real a0;
+  a0=arg[0][0];
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[0][1];
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[0][2];
+  if (res[0]!=0) res[0][2]=a0;
+  a0=arg[0][3];
+  if (res[0]!=0) res[0][3]=a0;
+  a0=arg[0][4];
+  if (res[0]!=0) res[0][4]=a0;
+  return 0;
+}
+
+static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
   casadi_int i;
-  casadi_real *rr, *w01=w+5, w02, *w03=w+7, w04, *w05=w+9, *w06=w+11, *w07=w+13, *w08=w+15, *w09=w+17, *w10=w+19, w11;
-  casadi_real *w12=w+21, *w13=w+23, *w14=w+25, *w15=w+27, *w16=w+29, w17, *w18=w+31, *w19=w+33, *w20=w+35, *w21=w+2537, *w22=w+3162, *w23=w+3166;
-  casadi_real *w24=w+3171, *w25=w+3176, *w26=w+3181, *w27=w+3306, *w28=w+3311, *w29=w+3336, w30, *w31=w+3341, w32, *w33=w+3966, *w34=w+4591, *w35=w+7093;
-  casadi_real w36, w37, w38, *w39=w+7718, *w40=w+8343, w41, w42, *w43=w+8969, *w44=w+9595, w45, *w46=w+10221, *w47=w+10847;
-  casadi_real w48;
-  const casadi_real *cr, *cs, *wr00, *wr01, *wr03, *wr08, *wr20, *wr33, *wr34, *wr35, *wr43, *wr44;
-  const casadi_real *wr47;
-  wr00 = arg[0];
-  wr01 = wr00+0;
-  w02 = 1.6666666666666666e-04;
-  wr03 = wr00+2;
-  w04 = 5.0000000000000001e-04;
-  casadi_copy(casadi_c0, 2, w05);
-  for (i=0, rr=w06, cr=w05, cs=wr01; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  casadi_copy(casadi_c1, 2, w07);
-  for (i=0, rr=w08, cr=w07, cs=wr03; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w06, cs=w08; i<2; ++i) (*rr++) += (*cs++);
-  casadi_copy(casadi_c2, 2, w08);
-  casadi_copy(casadi_c3, 2, w09);
-  casadi_copy(casadi_c4, 2, w10);
-  w11 = arg[2][0];
-  for (i=0, rr=w12, cr=w10; i<2; ++i) (*rr++)  = ((*cr++)*w11);
-  for (i=0, rr=w12, cr=w09, cs=w12; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w12, cs=w12; i<2; ++i) *rr++ = sin( *cs++ );
-  for (i=0, rr=w12, cr=w08, cs=w12; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w06, cs=w12; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w13, cs=w06; i<2; ++i) (*rr++)  = (w04*(*cs++));
-  for (i=0, rr=w13, cr=wr03, cs=w13; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w14, cs=w13; i<2; ++i) *rr++ = (2.* *cs++ );
-  for (i=0, rr=w14, cr=wr03, cs=w14; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w15, cs=wr03; i<2; ++i) (*rr++)  = (w04*(*cs++));
-  for (i=0, rr=w15, cr=wr01, cs=w15; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w15, cr=w05, cs=w15; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w16, cr=w07, cs=w13; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w15, cs=w16; i<2; ++i) (*rr++) += (*cs++);
-  w17  = (w04+w11);
-  for (i=0, rr=w16, cr=w10; i<2; ++i) (*rr++)  = ((*cr++)*w17);
-  for (i=0, rr=w16, cr=w09, cs=w16; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w16, cs=w16; i<2; ++i) *rr++ = sin( *cs++ );
-  for (i=0, rr=w16, cr=w08, cs=w16; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w15, cs=w16; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w18, cs=w15; i<2; ++i) (*rr++)  = (w04*(*cs++));
-  for (i=0, rr=w18, cr=wr03, cs=w18; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w19, cs=w18; i<2; ++i) *rr++ = (2.* *cs++ );
-  for (i=0, rr=w14, cs=w19; i<2; ++i) (*rr++) += (*cs++);
-  w17 = 1.0000000000000000e-03;
-  for (i=0, rr=w13, cs=w13; i<2; ++i) (*rr++)  = (w04*(*cs++));
-  for (i=0, rr=w13, cr=wr01, cs=w13; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w13, cr=w05, cs=w13; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w19, cr=w07, cs=w18; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w13, cs=w19; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w13, cs=w16; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w16, cs=w13; i<2; ++i) (*rr++)  = (w17*(*cs++));
-  for (i=0, rr=w16, cr=wr03, cs=w16; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w14, cs=w16; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w14, cs=w14; i<2; ++i) (*rr++)  = (w02*(*cs++));
-  for (i=0, rr=w14, cr=wr01, cs=w14; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  casadi_copy(w14, 2, res[0]);
-  for (i=0, rr=w15, cs=w15; i<2; ++i) *rr++ = (2.* *cs++ );
-  for (i=0, rr=w06, cs=w15; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w13, cs=w13; i<2; ++i) *rr++ = (2.* *cs++ );
-  for (i=0, rr=w06, cs=w13; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w18, cs=w18; i<2; ++i) (*rr++)  = (w17*(*cs++));
-  for (i=0, rr=w18, cr=wr01, cs=w18; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w18, cr=w05, cs=w18; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w16, cr=w07, cs=w16; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w18, cs=w16; i<2; ++i) (*rr++) += (*cs++);
-  w11  = (w17+w11);
-  for (i=0, rr=w10; i<2; ++i) (*rr++) *= w11;
-  for (i=0, rr=w09, cs=w10; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w09, cs=w09; i<2; ++i) *rr++ = sin( *cs++ );
-  for (i=0, rr=w08, cs=w09; i<2; ++i) (*rr++) *= (*cs++);
-  for (i=0, rr=w18, cs=w08; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w06, cs=w18; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w06, cs=w06; i<2; ++i) (*rr++)  = (w02*(*cs++));
-  for (i=0, rr=w06, cr=wr03, cs=w06; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  if (res[0]) casadi_copy(w06, 2, res[0]+2);
-  wr20 = wr00+4;
-  casadi_clear(w21, 625);
-  casadi_copy(arg[1], 4, w22);
-  for (rr=(&w02), cs=w22+3; cs!=w22+4; cs+=1) *rr++ = *cs;
-  casadi_copy(casadi_c5, 5, w23);
-  for (i=0, rr=w24, cs=w23; i<5; ++i) (*rr++)  = (w02-(*cs++));
-  for (i=0, rr=w24, cs=w24; i<5; ++i) *rr++ = casadi_sq( *cs++ );
-  casadi_fill(w25, 5, 2.5000000000000000e-01);
-  for (i=0, rr=w24, cs=w25; i<5; ++i) (*rr++) /= (*cs++);
-  for (i=0, rr=w24, cs=w24; i<5; ++i) *rr++ = (- *cs++ );
-  for (i=0, rr=w24, cs=w24; i<5; ++i) *rr++ = exp( *cs++ );
-  casadi_clear(w26, 125);
-  for (rr=(&w02), cs=w22+2; cs!=w22+3; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w27, cs=w23; i<5; ++i) (*rr++)  = (w02-(*cs++));
-  for (i=0, rr=w27, cs=w27; i<5; ++i) *rr++ = casadi_sq( *cs++ );
-  for (i=0, rr=w27, cs=w25; i<5; ++i) (*rr++) /= (*cs++);
-  for (i=0, rr=w27, cs=w27; i<5; ++i) *rr++ = (- *cs++ );
-  for (i=0, rr=w27, cs=w27; i<5; ++i) *rr++ = exp( *cs++ );
-  casadi_clear(w28, 25);
-  for (rr=(&w02), cs=w22+1; cs!=w22+2; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w29, cs=w23; i<5; ++i) (*rr++)  = (w02-(*cs++));
-  for (i=0, rr=w29, cs=w29; i<5; ++i) *rr++ = casadi_sq( *cs++ );
-  for (i=0, rr=w29, cs=w25; i<5; ++i) (*rr++) /= (*cs++);
-  for (i=0, rr=w29, cs=w29; i<5; ++i) *rr++ = (- *cs++ );
-  for (i=0, rr=w29, cs=w29; i<5; ++i) *rr++ = exp( *cs++ );
-  for (rr=(&w02), cs=w22+0; cs!=w22+1; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w23, cs=w23; i<5; ++i) (*rr++)  = (w02-(*cs++));
-  for (i=0, rr=w23, cs=w23; i<5; ++i) *rr++ = casadi_sq( *cs++ );
-  for (i=0, rr=w23, cs=w25; i<5; ++i) (*rr++) /= (*cs++);
-  for (i=0, rr=w23, cs=w23; i<5; ++i) *rr++ = (- *cs++ );
-  for (i=0, rr=w23, cs=w23; i<5; ++i) *rr++ = exp( *cs++ );
-  casadi_mtimes_dense(w29, 5, 1, w23, 5, w28, 0);
-  casadi_mtimes_dense(w27, 5, 1, w28, 25, w26, 0);
-  casadi_mtimes_dense(w24, 5, 1, w26, 125, w21, 0);
-  w02 = 7.0559999999999989e-01;
-  casadi_copy(casadi_c6, 2, w06);
-  for (rr=w18, cs=w22+0; cs!=w22+2; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w01, cr=w18, cs=wr01; i<2; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  for (i=0, rr=w06, cs=w01; i<2; ++i) (*rr++) *= (*cs++);
-  casadi_copy(casadi_c7, 2, w01);
-  for (rr=w08, cs=w22+2; cs!=w22+4; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w03, cr=w08, cs=wr03; i<2; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  for (i=0, rr=w01, cs=w03; i<2; ++i) (*rr++) *= (*cs++);
-  for (i=0, rr=w06, cs=w01; i<2; ++i) (*rr++) += (*cs++);
-  for (rr=(&w11), cs=w06+0; cs!=w06+1; cs+=1) *rr++ = *cs;
-  w04 = casadi_sq( w11 );
-  w02  = (w02<w04);
-  w04  = (w02?w11:0);
-  w30 = 1.0000000000000000e-02;
-  w04 /= w30;
-  for (i=0, rr=w31, cr=w21; i<625; ++i) (*rr++)  = ((*cr++)*w04);
-  w04 = 2.0000000000000000e-03;
-  w32  = (w02?w04:0);
-  w30  = (w32/w30);
-  wr33 = wr00+4;
-  wr34 = arg[3];
-  wr35 = wr34+0;
-  for (i=0, rr=w35, cr=wr33, cs=wr35; i<625; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  for (i=0, rr=w35, cs=w35; i<625; ++i) (*rr++)  = (w30*(*cs++));
-  for (i=0, rr=w31, cs=w35; i<625; ++i) (*rr++) -= (*cs++);
-  w30 = 1.;
-  w36 = 200.;
-  w37 = 0.;
-  for (i=0, rr=w35, cs=wr33; i<625; ++i) *rr++ = casadi_fabs( *cs++ );
-  w38 = 100.;
-  for (i=0, rr=w35; i<625; ++i) (*rr++) -= w38;
-  for (i=0, rr=w35, cs=w35; i<625; ++i) (*rr++)  = casadi_fmax(w37,(*cs++));
-  for (i=0, rr=w35, cs=w35; i<625; ++i) (*rr++)  = (w36*(*cs++));
-  for (i=0, rr=w35, cs=w35; i<625; ++i) (*rr++)  = casadi_fmin(w30,(*cs++));
-  for (i=0, rr=w39, cr=w31, cs=wr33; i<625; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w39, cs=w39; i<625; ++i) (*rr++)  = (w37<(*cs++));
-  for (i=0, rr=w35, cs=w39; i<625; ++i) (*rr++) *= (*cs++);
-  for (i=0, rr=w35, cr=w31, cs=w35; i<625; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w31, cs=w35; i<625; ++i) (*rr++) -= (*cs++);
-  rr=w40;
-  for (i=0, cs=w21; i<625; ++i) *rr++ = *cs++;
-  *rr++ = w30;
-  for (i=0, rr=w05, cs=w18; i<2; ++i) (*rr++) *= (*cs++);
-  for (i=0, rr=w07, cs=w08; i<2; ++i) (*rr++) *= (*cs++);
-  for (i=0, rr=w05, cs=w07; i<2; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w05, cs=w12; i<2; ++i) (*rr++) += (*cs++);
-  w41 = casadi_dot(625, wr33, w21);
-  wr33 = wr00+1255;
-  w42 = casadi_dot(625, wr33, w21);
-  rr=w12;
-  *rr++ = w41;
-  *rr++ = w42;
-  for (i=0, rr=w05, cs=w12; i<2; ++i) (*rr++) -= (*cs++);
-  for (i=0, rr=w35, cs=w21; i<625; ++i) *rr++ = casadi_sq( *cs++ );
-  for (i=0, rr=w35, cr=w21, cs=w35; i<625; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  for (i=0, rr=w35, cs=w35; i<625; ++i) (*rr++)  = casadi_fmax(w37,(*cs++));
-  for (i=0, rr=w35, cs=w35; i<625; ++i) *rr++ = sqrt( *cs++ );
-  w41 = casadi_norm_1(625, w35);
-  rr=w12;
-  *rr++ = w41;
-  *rr++ = w41;
-  for (i=0, rr=w07, cr=w06, cs=w12; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  w42 = 5.0000000000000001e-03;
-  for (i=0, rr=w07; i<2; ++i) (*rr++) /= w42;
-  for (i=0, rr=w07, cs=w07; i<2; ++i) *rr++ = tanh( *cs++ );
-  wr08 = wr00+2506;
-  for (i=0, rr=w18, cr=w07, cs=wr08; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w18, cs=w12; i<2; ++i) (*rr++) *= (*cs++);
-  for (i=0, rr=w05, cs=w18; i<2; ++i) (*rr++) -= (*cs++);
-  wr43 = wr00+629;
-  w42 = casadi_dot(626, wr43, w40);
-  wr44 = wr00+1880;
-  w45 = casadi_dot(626, wr44, w40);
-  rr=w18;
-  *rr++ = w42;
-  *rr++ = w45;
-  for (i=0, rr=w05, cs=w18; i<2; ++i) (*rr++) /= (*cs++);
-  for (rr=(&w42), cs=w05+0; cs!=w05+1; cs+=1) *rr++ = *cs;
-  w42 *= w11;
-  w42  = (w02?w42:0);
-  w45 = 32000.;
-  w42 /= w45;
-  for (i=0, rr=w46, cr=w40; i<626; ++i) (*rr++)  = ((*cr++)*w42);
-  w32 /= w45;
-  wr47 = wr34+625;
-  for (i=0, rr=w47, cr=wr43, cs=wr47; i<626; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  for (i=0, rr=w47, cs=w47; i<626; ++i) (*rr++)  = (w32*(*cs++));
-  for (i=0, rr=w46, cs=w47; i<626; ++i) (*rr++) -= (*cs++);
-  w32 = 5.5000000000000000e-02;
-  for (i=0, rr=w43, cr=wr43; i<626; ++i) (*rr++)  = ((*cr++)-w32);
-  for (i=0, rr=w47, cs=w43; i<626; ++i) *rr++ = casadi_fabs( *cs++ );
-  w32 = 4.5000000000000005e-02;
-  for (i=0, rr=w47; i<626; ++i) (*rr++) -= w32;
-  for (i=0, rr=w47, cs=w47; i<626; ++i) (*rr++)  = casadi_fmax(w37,(*cs++));
-  for (i=0, rr=w47, cs=w47; i<626; ++i) (*rr++)  = (w36*(*cs++));
-  for (i=0, rr=w47, cs=w47; i<626; ++i) (*rr++)  = casadi_fmin(w30,(*cs++));
-  for (i=0, rr=w43, cr=w46, cs=w43; i<626; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w43, cs=w43; i<626; ++i) (*rr++)  = (w37<(*cs++));
-  for (i=0, rr=w47, cs=w43; i<626; ++i) (*rr++) *= (*cs++);
-  for (i=0, rr=w47, cr=w46, cs=w47; i<626; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w46, cs=w47; i<626; ++i) (*rr++) -= (*cs++);
-  w32 = 6.0024999999999995e-02;
-  for (rr=(&w45), cs=w06+1; cs!=w06+2; cs+=1) *rr++ = *cs;
-  w42 = casadi_sq( w45 );
-  w32  = (w32<w42);
-  w42  = (w32?w45:0);
-  w48 = 2.5000000000000001e-02;
-  w42 /= w48;
-  for (i=0, rr=w21; i<625; ++i) (*rr++) *= w42;
-  w04  = (w32?w04:0);
-  w48  = (w04/w48);
-  wr35 = wr34+1251;
-  for (i=0, rr=w35, cr=wr33, cs=wr35; i<625; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  for (i=0, rr=w35, cs=w35; i<625; ++i) (*rr++)  = (w48*(*cs++));
-  for (i=0, rr=w21, cs=w35; i<625; ++i) (*rr++) -= (*cs++);
-  for (i=0, rr=w35, cs=wr33; i<625; ++i) *rr++ = casadi_fabs( *cs++ );
-  for (i=0, rr=w35; i<625; ++i) (*rr++) -= w38;
-  for (i=0, rr=w35, cs=w35; i<625; ++i) (*rr++)  = casadi_fmax(w37,(*cs++));
-  for (i=0, rr=w35, cs=w35; i<625; ++i) (*rr++)  = (w36*(*cs++));
-  for (i=0, rr=w35, cs=w35; i<625; ++i) (*rr++)  = casadi_fmin(w30,(*cs++));
-  for (i=0, rr=w33, cr=w21, cs=wr33; i<625; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w33, cs=w33; i<625; ++i) (*rr++)  = (w37<(*cs++));
-  for (i=0, rr=w35, cs=w33; i<625; ++i) (*rr++) *= (*cs++);
-  for (i=0, rr=w35, cr=w21, cs=w35; i<625; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w21, cs=w35; i<625; ++i) (*rr++) -= (*cs++);
-  for (rr=(&w38), cs=w05+1; cs!=w05+2; cs+=1) *rr++ = *cs;
-  w38 *= w45;
-  w38  = (w32?w38:0);
-  w48 = 20000.;
-  w38 /= w48;
-  for (i=0, rr=w40; i<626; ++i) (*rr++) *= w38;
-  w04 /= w48;
-  wr47 = wr34+1876;
-  for (i=0, rr=w47, cr=wr44, cs=wr47; i<626; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  for (i=0, rr=w47, cs=w47; i<626; ++i) (*rr++)  = (w04*(*cs++));
-  for (i=0, rr=w40, cs=w47; i<626; ++i) (*rr++) -= (*cs++);
-  w04 = 2.0500000000000002e-01;
-  for (i=0, rr=w44, cr=wr44; i<626; ++i) (*rr++)  = ((*cr++)-w04);
-  for (i=0, rr=w47, cs=w44; i<626; ++i) *rr++ = casadi_fabs( *cs++ );
-  w04 = 1.9500000000000001e-01;
-  for (i=0, rr=w47; i<626; ++i) (*rr++) -= w04;
-  for (i=0, rr=w47, cs=w47; i<626; ++i) (*rr++)  = casadi_fmax(w37,(*cs++));
-  for (i=0, rr=w47, cs=w47; i<626; ++i) (*rr++)  = (w36*(*cs++));
-  for (i=0, rr=w47, cs=w47; i<626; ++i) (*rr++)  = casadi_fmin(w30,(*cs++));
-  for (i=0, rr=w44, cr=w40, cs=w44; i<626; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w44, cs=w44; i<626; ++i) (*rr++)  = (w37<(*cs++));
-  for (i=0, rr=w47, cs=w44; i<626; ++i) (*rr++) *= (*cs++);
-  for (i=0, rr=w47, cr=w40, cs=w47; i<626; ++i) (*rr++)  = ((*cr++)*(*cs++));
-  for (i=0, rr=w40, cs=w47; i<626; ++i) (*rr++) -= (*cs++);
-  rr=w34;
-  for (i=0, cs=w31; i<625; ++i) *rr++ = *cs++;
-  for (i=0, cs=w46; i<626; ++i) *rr++ = *cs++;
-  for (i=0, cs=w21; i<625; ++i) *rr++ = *cs++;
-  for (i=0, cs=w40; i<626; ++i) *rr++ = *cs++;
-  for (i=0, rr=w34, cs=w34; i<2502; ++i) (*rr++)  = (w17*(*cs++));
-  for (i=0, rr=w20, cr=wr20, cs=w34; i<2502; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  if (res[0]) casadi_copy(w20, 2502, res[0]+4);
-  for (rr=(&w04), cs=w07+0; cs!=w07+1; cs+=1) *rr++ = *cs;
-  w04  = (w41*w04);
-  w04 *= w11;
-  w11 = wr00[2506];
-  w48 = 8.;
-  w48  = (w11-w48);
-  w48  = (w17*w48);
-  w04 -= w48;
-  w48  = (w02?w04:0);
-  w38 = casadi_fabs( w11 );
-  w42 = 32.;
-  w38 -= w42;
-  w38  = casadi_fmax(w37,w38);
-  w38  = (w36*w38);
-  w38  = casadi_fmin(w30,w38);
-  w11  = (w04*w11);
-  w11  = (w02?w11:0);
-  w11  = (w37<w11);
-  w38 *= w11;
-  w04 *= w38;
-  w02  = (w02?w04:0);
-  w48 -= w02;
-  for (rr=(&w02), cs=w07+1; cs!=w07+2; cs+=1) *rr++ = *cs;
-  w41 *= w02;
-  w41 *= w45;
-  w45 = wr00[2507];
-  w02 = 20.;
-  w02  = (w45-w02);
-  w02  = (w17*w02);
-  w41 -= w02;
-  w02  = (w32?w41:0);
-  w04 = casadi_fabs( w45 );
-  w38 = 80.;
-  w04 -= w38;
-  w04  = casadi_fmax(w37,w04);
-  w36 *= w04;
-  w30  = casadi_fmin(w30,w36);
-  w45  = (w41*w45);
-  w45  = (w32?w45:0);
-  w37  = (w37<w45);
-  w30 *= w37;
-  w41 *= w30;
-  w32  = (w32?w41:0);
-  w02 -= w32;
-  rr=w07;
-  *rr++ = w48;
-  *rr++ = w02;
-  for (i=0, rr=w07, cs=w07; i<2; ++i) (*rr++)  = (w17*(*cs++));
-  for (i=0, rr=w08, cr=wr08, cs=w07; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  if (res[0]) casadi_copy(w08, 2, res[0]+2506);
-  casadi_copy(w05, 2, res[1]);
+  casadi_real* *res1;
+  const casadi_real* *arg1;
+  arg1 = arg+5;
+  for (i=0; i<5; ++i) arg1[i]=arg[i];
+  res1 = res+1;
+  for (i=0; i<1; ++i) res1[i]=res[i];
+  for (i=0; i<125; ++i) {
+    if (casadi_f3(arg1, res1, iw, w, 0)) return 1;
+    if (arg1[0]) arg1[0]+=5;
+    if (arg1[1]) arg1[1]+=5;
+    if (arg1[2]) arg1[2]+=5;
+    if (arg1[3]) arg1[3]+=1;
+    if (arg1[4]) arg1[4]+=1;
+    if (res1[0]) res1[0]+=5;
+  }
+  return 0;
+}
+
+static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10;
+  a00=arg[0][0];
+  a01=1.0000000000000000e-03;
+  a02=arg[2][0];
+  a03=arg[3][0];
+  a02=(a02*a03);
+  a04=arg[4][0];
+  a05=arg[1][0];
+  a05=(a00-a05);
+  a05=(a04*a05);
+  a02=(a02-a05);
+  a05=1.;
+  a06=200.;
+  a07=0.;
+  a08=casadi_fabs(a00);
+  a09=100.;
+  a08=(a08-a09);
+  a08=casadi_fmax(a07,a08);
+  a08=(a06*a08);
+  a08=casadi_fmin(a05,a08);
+  a10=(a02*a00);
+  a10=(a07<a10);
+  a08=(a08*a10);
+  a08=(a02*a08);
+  a02=(a02-a08);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][0]=a00;
+  a00=arg[0][1];
+  a02=arg[2][1];
+  a02=(a02*a03);
+  a08=arg[1][1];
+  a08=(a00-a08);
+  a08=(a04*a08);
+  a02=(a02-a08);
+  a08=casadi_fabs(a00);
+  a08=(a08-a09);
+  a08=casadi_fmax(a07,a08);
+  a08=(a06*a08);
+  a08=casadi_fmin(a05,a08);
+  a10=(a02*a00);
+  a10=(a07<a10);
+  a08=(a08*a10);
+  a08=(a02*a08);
+  a02=(a02-a08);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][1]=a00;
+  a00=arg[0][2];
+  a02=arg[2][2];
+  a02=(a02*a03);
+  a08=arg[1][2];
+  a08=(a00-a08);
+  a08=(a04*a08);
+  a02=(a02-a08);
+  a08=casadi_fabs(a00);
+  a08=(a08-a09);
+  a08=casadi_fmax(a07,a08);
+  a08=(a06*a08);
+  a08=casadi_fmin(a05,a08);
+  a10=(a02*a00);
+  a10=(a07<a10);
+  a08=(a08*a10);
+  a08=(a02*a08);
+  a02=(a02-a08);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][2]=a00;
+  a00=arg[0][3];
+  a02=arg[2][3];
+  a02=(a02*a03);
+  a08=arg[1][3];
+  a08=(a00-a08);
+  a08=(a04*a08);
+  a02=(a02-a08);
+  a08=casadi_fabs(a00);
+  a08=(a08-a09);
+  a08=casadi_fmax(a07,a08);
+  a08=(a06*a08);
+  a08=casadi_fmin(a05,a08);
+  a10=(a02*a00);
+  a10=(a07<a10);
+  a08=(a08*a10);
+  a08=(a02*a08);
+  a02=(a02-a08);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][3]=a00;
+  a00=arg[0][4];
+  a02=arg[2][4];
+  a02=(a02*a03);
+  a03=arg[1][4];
+  a03=(a00-a03);
+  a04=(a04*a03);
+  a02=(a02-a04);
+  a04=casadi_fabs(a00);
+  a04=(a04-a09);
+  a04=casadi_fmax(a07,a04);
+  a06=(a06*a04);
+  a05=casadi_fmin(a05,a06);
+  a06=(a02*a00);
+  a07=(a07<a06);
+  a05=(a05*a07);
+  a05=(a02*a05);
+  a02=(a02-a05);
+  a01=(a01*a02);
+  a00=(a00+a01);
+  if (res[0]!=0) res[0][4]=a00;
+  return 0;
+}
+
+static int casadi_f4(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
+  casadi_int i;
+  casadi_real* *res1;
+  const casadi_real* *arg1;
+  arg1 = arg+5;
+  for (i=0; i<5; ++i) arg1[i]=arg[i];
+  res1 = res+1;
+  for (i=0; i<1; ++i) res1[i]=res[i];
+  for (i=0; i<125; ++i) {
+    if (casadi_f5(arg1, res1, iw, w, 0)) return 1;
+    if (arg1[0]) arg1[0]+=5;
+    if (arg1[1]) arg1[1]+=5;
+    if (arg1[2]) arg1[2]+=5;
+    if (arg1[3]) arg1[3]+=1;
+    if (arg1[4]) arg1[4]+=1;
+    if (res1[0]) res1[0]+=5;
+  }
+  return 0;
+}
+
+static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
+  if ((casadi_int)(*arg[0])) {
+    if (casadi_f4(arg+1, res, iw, w, 0)) return 1;
+  } else {
+    if (casadi_f2(arg+1, res, iw, w, 0)) return 1;
+  }
+  return 0;
+}
+
+static int casadi_f8(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+  casadi_real a0;
+  a0=arg[0][0];
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[0][1];
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[0][2];
+  if (res[0]!=0) res[0][2]=a0;
+  a0=arg[0][3];
+  if (res[0]!=0) res[0][3]=a0;
+  a0=arg[0][4];
+  if (res[0]!=0) res[0][4]=a0;
+  return 0;
+}
+
+static int casadi_f7(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
+  casadi_int i;
+  casadi_real* *res1;
+  const casadi_real* *arg1;
+  arg1 = arg+5;
+  for (i=0; i<5; ++i) arg1[i]=arg[i];
+  res1 = res+1;
+  for (i=0; i<1; ++i) res1[i]=res[i];
+  for (i=0; i<125; ++i) {
+    if (casadi_f8(arg1, res1, iw, w, 0)) return 1;
+    if (arg1[0]) arg1[0]+=5;
+    if (arg1[1]) arg1[1]+=5;
+    if (arg1[2]) arg1[2]+=5;
+    if (arg1[3]) arg1[3]+=1;
+    if (arg1[4]) arg1[4]+=1;
+    if (res1[0]) res1[0]+=5;
+  }
+  return 0;
+}
+
+static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  a00=arg[0][0];
+  a01=1.0000000000000000e-03;
+  a02=arg[2][0];
+  a03=arg[3][0];
+  a02=(a02*a03);
+  a04=arg[4][0];
+  a05=arg[1][0];
+  a05=(a00-a05);
+  a05=(a04*a05);
+  a02=(a02-a05);
+  a05=1.;
+  a06=200.;
+  a07=0.;
+  a08=5.5000000000000000e-02;
+  a09=(a00-a08);
+  a10=casadi_fabs(a09);
+  a11=4.5000000000000005e-02;
+  a10=(a10-a11);
+  a10=casadi_fmax(a07,a10);
+  a10=(a06*a10);
+  a10=casadi_fmin(a05,a10);
+  a09=(a02*a09);
+  a09=(a07<a09);
+  a10=(a10*a09);
+  a10=(a02*a10);
+  a02=(a02-a10);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][0]=a00;
+  a00=arg[0][1];
+  a02=arg[2][1];
+  a02=(a02*a03);
+  a10=arg[1][1];
+  a10=(a00-a10);
+  a10=(a04*a10);
+  a02=(a02-a10);
+  a10=(a00-a08);
+  a09=casadi_fabs(a10);
+  a09=(a09-a11);
+  a09=casadi_fmax(a07,a09);
+  a09=(a06*a09);
+  a09=casadi_fmin(a05,a09);
+  a10=(a02*a10);
+  a10=(a07<a10);
+  a09=(a09*a10);
+  a09=(a02*a09);
+  a02=(a02-a09);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][1]=a00;
+  a00=arg[0][2];
+  a02=arg[2][2];
+  a02=(a02*a03);
+  a09=arg[1][2];
+  a09=(a00-a09);
+  a09=(a04*a09);
+  a02=(a02-a09);
+  a09=(a00-a08);
+  a10=casadi_fabs(a09);
+  a10=(a10-a11);
+  a10=casadi_fmax(a07,a10);
+  a10=(a06*a10);
+  a10=casadi_fmin(a05,a10);
+  a09=(a02*a09);
+  a09=(a07<a09);
+  a10=(a10*a09);
+  a10=(a02*a10);
+  a02=(a02-a10);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][2]=a00;
+  a00=arg[0][3];
+  a02=arg[2][3];
+  a02=(a02*a03);
+  a10=arg[1][3];
+  a10=(a00-a10);
+  a10=(a04*a10);
+  a02=(a02-a10);
+  a10=(a00-a08);
+  a09=casadi_fabs(a10);
+  a09=(a09-a11);
+  a09=casadi_fmax(a07,a09);
+  a09=(a06*a09);
+  a09=casadi_fmin(a05,a09);
+  a10=(a02*a10);
+  a10=(a07<a10);
+  a09=(a09*a10);
+  a09=(a02*a09);
+  a02=(a02-a09);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][3]=a00;
+  a00=arg[0][4];
+  a02=arg[2][4];
+  a02=(a02*a03);
+  a03=arg[1][4];
+  a03=(a00-a03);
+  a04=(a04*a03);
+  a02=(a02-a04);
+  a08=(a00-a08);
+  a04=casadi_fabs(a08);
+  a04=(a04-a11);
+  a04=casadi_fmax(a07,a04);
+  a06=(a06*a04);
+  a05=casadi_fmin(a05,a06);
+  a08=(a02*a08);
+  a07=(a07<a08);
+  a05=(a05*a07);
+  a05=(a02*a05);
+  a02=(a02-a05);
+  a01=(a01*a02);
+  a00=(a00+a01);
+  if (res[0]!=0) res[0][4]=a00;
+  return 0;
+}
+
+static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
+  casadi_int i;
+  casadi_real* *res1;
+  const casadi_real* *arg1;
+  arg1 = arg+5;
+  for (i=0; i<5; ++i) arg1[i]=arg[i];
+  res1 = res+1;
+  for (i=0; i<1; ++i) res1[i]=res[i];
+  for (i=0; i<125; ++i) {
+    if (casadi_f10(arg1, res1, iw, w, 0)) return 1;
+    if (arg1[0]) arg1[0]+=5;
+    if (arg1[1]) arg1[1]+=5;
+    if (arg1[2]) arg1[2]+=5;
+    if (arg1[3]) arg1[3]+=1;
+    if (arg1[4]) arg1[4]+=1;
+    if (res1[0]) res1[0]+=5;
+  }
+  return 0;
+}
+
+static int casadi_f6(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
+  if ((casadi_int)(*arg[0])) {
+    if (casadi_f9(arg+1, res, iw, w, 0)) return 1;
+  } else {
+    if (casadi_f7(arg+1, res, iw, w, 0)) return 1;
+  }
+  return 0;
+}
+
+static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+  casadi_real a0;
+  a0=arg[0][0];
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[0][1];
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[0][2];
+  if (res[0]!=0) res[0][2]=a0;
+  a0=arg[0][3];
+  if (res[0]!=0) res[0][3]=a0;
+  a0=arg[0][4];
+  if (res[0]!=0) res[0][4]=a0;
+  return 0;
+}
+
+static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
+  casadi_int i;
+  casadi_real* *res1;
+  const casadi_real* *arg1;
+  arg1 = arg+5;
+  for (i=0; i<5; ++i) arg1[i]=arg[i];
+  res1 = res+1;
+  for (i=0; i<1; ++i) res1[i]=res[i];
+  for (i=0; i<125; ++i) {
+    if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
+    if (arg1[0]) arg1[0]+=5;
+    if (arg1[1]) arg1[1]+=5;
+    if (arg1[2]) arg1[2]+=5;
+    if (arg1[3]) arg1[3]+=1;
+    if (arg1[4]) arg1[4]+=1;
+    if (res1[0]) res1[0]+=5;
+  }
+  return 0;
+}
+
+static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  a00=arg[0][0];
+  a01=1.0000000000000000e-03;
+  a02=arg[2][0];
+  a03=arg[3][0];
+  a02=(a02*a03);
+  a04=arg[4][0];
+  a05=arg[1][0];
+  a05=(a00-a05);
+  a05=(a04*a05);
+  a02=(a02-a05);
+  a05=1.;
+  a06=200.;
+  a07=0.;
+  a08=2.0500000000000002e-01;
+  a09=(a00-a08);
+  a10=casadi_fabs(a09);
+  a11=1.9500000000000001e-01;
+  a10=(a10-a11);
+  a10=casadi_fmax(a07,a10);
+  a10=(a06*a10);
+  a10=casadi_fmin(a05,a10);
+  a09=(a02*a09);
+  a09=(a07<a09);
+  a10=(a10*a09);
+  a10=(a02*a10);
+  a02=(a02-a10);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][0]=a00;
+  a00=arg[0][1];
+  a02=arg[2][1];
+  a02=(a02*a03);
+  a10=arg[1][1];
+  a10=(a00-a10);
+  a10=(a04*a10);
+  a02=(a02-a10);
+  a10=(a00-a08);
+  a09=casadi_fabs(a10);
+  a09=(a09-a11);
+  a09=casadi_fmax(a07,a09);
+  a09=(a06*a09);
+  a09=casadi_fmin(a05,a09);
+  a10=(a02*a10);
+  a10=(a07<a10);
+  a09=(a09*a10);
+  a09=(a02*a09);
+  a02=(a02-a09);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][1]=a00;
+  a00=arg[0][2];
+  a02=arg[2][2];
+  a02=(a02*a03);
+  a09=arg[1][2];
+  a09=(a00-a09);
+  a09=(a04*a09);
+  a02=(a02-a09);
+  a09=(a00-a08);
+  a10=casadi_fabs(a09);
+  a10=(a10-a11);
+  a10=casadi_fmax(a07,a10);
+  a10=(a06*a10);
+  a10=casadi_fmin(a05,a10);
+  a09=(a02*a09);
+  a09=(a07<a09);
+  a10=(a10*a09);
+  a10=(a02*a10);
+  a02=(a02-a10);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][2]=a00;
+  a00=arg[0][3];
+  a02=arg[2][3];
+  a02=(a02*a03);
+  a10=arg[1][3];
+  a10=(a00-a10);
+  a10=(a04*a10);
+  a02=(a02-a10);
+  a10=(a00-a08);
+  a09=casadi_fabs(a10);
+  a09=(a09-a11);
+  a09=casadi_fmax(a07,a09);
+  a09=(a06*a09);
+  a09=casadi_fmin(a05,a09);
+  a10=(a02*a10);
+  a10=(a07<a10);
+  a09=(a09*a10);
+  a09=(a02*a09);
+  a02=(a02-a09);
+  a02=(a01*a02);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][3]=a00;
+  a00=arg[0][4];
+  a02=arg[2][4];
+  a02=(a02*a03);
+  a03=arg[1][4];
+  a03=(a00-a03);
+  a04=(a04*a03);
+  a02=(a02-a04);
+  a08=(a00-a08);
+  a04=casadi_fabs(a08);
+  a04=(a04-a11);
+  a04=casadi_fmax(a07,a04);
+  a06=(a06*a04);
+  a05=casadi_fmin(a05,a06);
+  a08=(a02*a08);
+  a07=(a07<a08);
+  a05=(a05*a07);
+  a05=(a02*a05);
+  a02=(a02-a05);
+  a01=(a01*a02);
+  a00=(a00+a01);
+  if (res[0]!=0) res[0][4]=a00;
+  return 0;
+}
+
+static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
+  casadi_int i;
+  casadi_real* *res1;
+  const casadi_real* *arg1;
+  arg1 = arg+5;
+  for (i=0; i<5; ++i) arg1[i]=arg[i];
+  res1 = res+1;
+  for (i=0; i<1; ++i) res1[i]=res[i];
+  for (i=0; i<125; ++i) {
+    if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
+    if (arg1[0]) arg1[0]+=5;
+    if (arg1[1]) arg1[1]+=5;
+    if (arg1[2]) arg1[2]+=5;
+    if (arg1[3]) arg1[3]+=1;
+    if (arg1[4]) arg1[4]+=1;
+    if (res1[0]) res1[0]+=5;
+  }
+  return 0;
+}
+
+static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
+  if ((casadi_int)(*arg[0])) {
+    if (casadi_f14(arg+1, res, iw, w, 0)) return 1;
+  } else {
+    if (casadi_f12(arg+1, res, iw, w, 0)) return 1;
+  }
+  return 0;
+}
+
+static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)mem;
+  casadi_int i;
+  casadi_real **res1=res+10, *rr, *w00=w+12, *w01=w+14, *w02=w+18, *w03=w+20, *w04=w+22, *w05=w+24, *w06=w+26, *w07=w+28, *w08=w+30, w09;
+  casadi_real *w10=w+32, *w12=w+799, *w13=w+34, w14, *w15=w+659, *w16=w+664, *w17=w+669, *w18=w+674, *w19=w+799, *w20=w+804, *w21=w+829, *w22=w+799;
+  casadi_real w23, *w24=w+14, *w25=w+14, *w26=w+12, *w27=w+799, w28, *w29=w+16, w30, w32, w33, w34, w35;
+  casadi_real w38, w39, w40, *w41=w+1424, *w42=w+799, w43, w44, w45, *w46=w+34;
+  const casadi_real **arg1=arg+4, *cr, *cs, *wr11, *wr12, *wr22, *wr25, *wr26, *wr27, *wr29, *wr31, *wr36;
+  const casadi_real *wr37, *wr42;
+  casadi_copy(casadi_c0, 2, w00);
+  casadi_copy(arg[1], 4, w01);
+  for (rr=w02, cs=w01+0; cs!=w01+2; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w03, cr=w00, cs=w02; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  casadi_copy(casadi_c1, 2, w04);
+  for (rr=w05, cs=w01+2; cs!=w01+4; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w06, cr=w04, cs=w05; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w03, cs=w06; i<2; ++i) (*rr++) += (*cs++);
+  casadi_copy(casadi_c2, 2, w06);
+  casadi_copy(casadi_c3, 2, w07);
+  casadi_copy(casadi_c4, 2, w08);
+  w09 = arg[2][0];
+  for (i=0, rr=w10, cr=w08; i<2; ++i) (*rr++)  = ((*cr++)*w09);
+  for (i=0, rr=w10, cr=w07, cs=w10; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (i=0, rr=w10, cs=w10; i<2; ++i) *rr++ = sin( *cs++ );
+  for (i=0, rr=w10, cr=w06, cs=w10; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w03, cs=w10; i<2; ++i) (*rr++) += (*cs++);
+  wr11 = arg[0];
+  wr12 = wr11+4;
+  casadi_clear(w13, 625);
+  w14 = w01[3];
+  casadi_copy(casadi_c5, 5, w15);
+  for (i=0, rr=w16, cs=w15; i<5; ++i) (*rr++)  = (w14-(*cs++));
+  for (i=0, rr=w16, cs=w16; i<5; ++i) *rr++ = casadi_sq( *cs++ );
+  casadi_fill(w17, 5, 2.5000000000000000e-01);
+  for (i=0, rr=w16, cs=w17; i<5; ++i) (*rr++) /= (*cs++);
+  for (i=0, rr=w16, cs=w16; i<5; ++i) *rr++ = (- *cs++ );
+  for (i=0, rr=w16, cs=w16; i<5; ++i) *rr++ = exp( *cs++ );
+  casadi_clear(w18, 125);
+  w14 = w01[2];
+  for (i=0, rr=w19, cs=w15; i<5; ++i) (*rr++)  = (w14-(*cs++));
+  for (i=0, rr=w19, cs=w19; i<5; ++i) *rr++ = casadi_sq( *cs++ );
+  for (i=0, rr=w19, cs=w17; i<5; ++i) (*rr++) /= (*cs++);
+  for (i=0, rr=w19, cs=w19; i<5; ++i) *rr++ = (- *cs++ );
+  for (i=0, rr=w19, cs=w19; i<5; ++i) *rr++ = exp( *cs++ );
+  casadi_clear(w20, 25);
+  w14 = w01[1];
+  for (i=0, rr=w21, cs=w15; i<5; ++i) (*rr++)  = (w14-(*cs++));
+  for (i=0, rr=w21, cs=w21; i<5; ++i) *rr++ = casadi_sq( *cs++ );
+  for (i=0, rr=w21, cs=w17; i<5; ++i) (*rr++) /= (*cs++);
+  for (i=0, rr=w21, cs=w21; i<5; ++i) *rr++ = (- *cs++ );
+  for (i=0, rr=w21, cs=w21; i<5; ++i) *rr++ = exp( *cs++ );
+  w14 = w01[0];
+  for (i=0, rr=w15, cs=w15; i<5; ++i) (*rr++)  = (w14-(*cs++));
+  for (i=0, rr=w15, cs=w15; i<5; ++i) *rr++ = casadi_sq( *cs++ );
+  for (i=0, rr=w15, cs=w17; i<5; ++i) (*rr++) /= (*cs++);
+  for (i=0, rr=w15, cs=w15; i<5; ++i) *rr++ = (- *cs++ );
+  for (i=0, rr=w15, cs=w15; i<5; ++i) *rr++ = exp( *cs++ );
+  casadi_mtimes_dense(w21, 5, 1, w15, 5, w20, 0);
+  casadi_mtimes_dense(w19, 5, 1, w20, 25, w18, 0);
+  casadi_mtimes_dense(w16, 5, 1, w18, 125, w13, 0);
+  w14 = casadi_dot(625, wr12, w13);
+  wr22 = wr11+1255;
+  w23 = casadi_dot(625, wr22, w13);
+  rr=w24;
+  *rr++ = w14;
+  *rr++ = w23;
+  for (i=0, rr=w03, cs=w24; i<2; ++i) (*rr++) -= (*cs++);
+  casadi_copy(casadi_c6, 2, w24);
+  wr25 = wr11+0;
+  for (i=0, rr=w02, cs=wr25; i<2; ++i) (*rr++) -= (*cs++);
+  for (i=0, rr=w24, cs=w02; i<2; ++i) (*rr++) *= (*cs++);
+  casadi_copy(casadi_c7, 2, w02);
+  wr26 = wr11+2;
+  for (i=0, rr=w05, cs=wr26; i<2; ++i) (*rr++) -= (*cs++);
+  for (i=0, rr=w02, cs=w05; i<2; ++i) (*rr++) *= (*cs++);
+  for (i=0, rr=w24, cs=w02; i<2; ++i) (*rr++) += (*cs++);
+  w14 = 0.;
+  for (i=0, rr=w27, cs=w13; i<625; ++i) *rr++ = casadi_sq( *cs++ );
+  for (i=0, rr=w27, cr=w13, cs=w27; i<625; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  for (i=0, rr=w27, cs=w27; i<625; ++i) (*rr++)  = casadi_fmax(w14,(*cs++));
+  for (i=0, rr=w27, cs=w27; i<625; ++i) *rr++ = sqrt( *cs++ );
+  w23 = casadi_norm_1(625, w27);
+  rr=w02;
+  *rr++ = w23;
+  *rr++ = w23;
+  for (i=0, rr=w05, cr=w24, cs=w02; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  w28 = 5.0000000000000001e-03;
+  for (i=0, rr=w05; i<2; ++i) (*rr++) /= w28;
+  for (i=0, rr=w05, cs=w05; i<2; ++i) *rr++ = tanh( *cs++ );
+  wr29 = wr11+2506;
+  for (i=0, rr=w29, cr=w05, cs=wr29; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w29, cs=w02; i<2; ++i) (*rr++) *= (*cs++);
+  for (i=0, rr=w03, cs=w29; i<2; ++i) (*rr++) -= (*cs++);
+  wr27 = wr11+629;
+  w28 = casadi_dot(625, wr27, w13);
+  w30 = wr11[1254];
+  w28 += w30;
+  wr31 = wr11+1880;
+  w32 = casadi_dot(625, wr31, w13);
+  w33 = wr11[2505];
+  w32 += w33;
+  rr=w29;
+  *rr++ = w28;
+  *rr++ = w32;
+  for (i=0, rr=w03, cs=w29; i<2; ++i) (*rr++) /= (*cs++);
+  casadi_copy(w03, 2, res[0]);
+  w28 = 7.0559999999999989e-01;
+  w32 = w24[0];
+  w34 = casadi_sq( w32 );
+  w28  = (w28<w34);
+  w34 = 1.;
+  w35  = (w28?w34:0);
+  wr36 = arg[3];
+  wr37 = wr36+0;
+  w38  = (w28?w32:0);
+  w39 = 1.0000000000000000e-02;
+  w38 /= w39;
+  for (i=0;i<125;++i) {
+    casadi_copy((&w38), 1, w18+ i*1);
+  }
+  w38 = 2.0000000000000000e-03;
+  w40  = (w28?w38:0);
+  w39  = (w40/w39);
+  for (i=0;i<125;++i) {
+    casadi_copy((&w39), 1, w41+ i*1);
+  }
+  arg1[0]=(&w35);
+  arg1[1]=wr12;
+  arg1[2]=wr37;
+  arg1[3]=w13;
+  arg1[4]=w18;
+  arg1[5]=w41;
+  res1[0]=w42;
+  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;
+  casadi_copy(w42, 625, res[1]);
+  wr42 = wr36+625;
+  w39 = w03[0];
+  w39 *= w32;
+  w39  = (w28?w39:0);
+  w43 = 32000.;
+  w39 /= w43;
+  for (i=0;i<125;++i) {
+    casadi_copy((&w39), 1, w18+ i*1);
+  }
+  w40 /= w43;
+  for (i=0;i<125;++i) {
+    casadi_copy((&w40), 1, w41+ i*1);
+  }
+  arg1[0]=(&w35);
+  arg1[1]=wr27;
+  arg1[2]=wr42;
+  arg1[3]=w13;
+  arg1[4]=w18;
+  arg1[5]=w41;
+  res1[0]=w12;
+  if (casadi_f6(arg1, res1, iw, w, 0)) return 1;
+  casadi_copy(w12, 625, res[2]);
+  w35 = 1.0000000000000000e-03;
+  w43 = wr36[1250];
+  w43  = (w30-w43);
+  w40 *= w43;
+  w39 -= w40;
+  w40 = 200.;
+  w43 = 5.5000000000000000e-02;
+  w43  = (w30-w43);
+  w44 = casadi_fabs( w43 );
+  w45 = 4.5000000000000005e-02;
+  w44 -= w45;
+  w44  = casadi_fmax(w14,w44);
+  w44  = (w40*w44);
+  w44  = casadi_fmin(w34,w44);
+  w43  = (w39*w43);
+  w43  = (w14<w43);
+  w44 *= w43;
+  w44  = (w39*w44);
+  w39 -= w44;
+  w39  = (w35*w39);
+  w30 += w39;
+  if (res[3]) res[3][0] = w30;
+  w30 = 6.0024999999999995e-02;
+  w39 = w24[1];
+  w44 = casadi_sq( w39 );
+  w30  = (w30<w44);
+  w44  = (w30?w34:0);
+  wr12 = wr36+1251;
+  w43  = (w30?w39:0);
+  w45 = 2.5000000000000001e-02;
+  w43 /= w45;
+  for (i=0;i<125;++i) {
+    casadi_copy((&w43), 1, w18+ i*1);
+  }
+  w38  = (w30?w38:0);
+  w45  = (w38/w45);
+  for (i=0;i<125;++i) {
+    casadi_copy((&w45), 1, w41+ i*1);
+  }
+  arg1[0]=(&w44);
+  arg1[1]=wr22;
+  arg1[2]=wr12;
+  arg1[3]=w13;
+  arg1[4]=w18;
+  arg1[5]=w41;
+  res1[0]=w27;
+  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;
+  casadi_copy(w27, 625, res[4]);
+  wr27 = wr36+1876;
+  w45 = w03[1];
+  w45 *= w39;
+  w45  = (w30?w45:0);
+  w43 = 20000.;
+  w45 /= w43;
+  for (i=0;i<125;++i) {
+    casadi_copy((&w45), 1, w18+ i*1);
+  }
+  w38 /= w43;
+  for (i=0;i<125;++i) {
+    casadi_copy((&w38), 1, w41+ i*1);
+  }
+  arg1[0]=(&w44);
+  arg1[1]=wr31;
+  arg1[2]=wr27;
+  arg1[3]=w13;
+  arg1[4]=w18;
+  arg1[5]=w41;
+  res1[0]=w22;
+  if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
+  casadi_copy(w22, 625, res[5]);
+  w44 = wr36[2501];
+  w44  = (w33-w44);
+  w38 *= w44;
+  w45 -= w38;
+  w38 = 2.0500000000000002e-01;
+  w38  = (w33-w38);
+  w44 = casadi_fabs( w38 );
+  w43 = 1.9500000000000001e-01;
+  w44 -= w43;
+  w44  = casadi_fmax(w14,w44);
+  w44  = (w40*w44);
+  w44  = casadi_fmin(w34,w44);
+  w38  = (w45*w38);
+  w38  = (w14<w38);
+  w44 *= w38;
+  w44  = (w45*w44);
+  w45 -= w44;
+  w45  = (w35*w45);
+  w33 += w45;
+  if (res[6]) res[6][0] = w33;
+  w33 = wr11[2506];
+  w45 = w05[0];
+  w45  = (w23*w45);
+  w45 *= w32;
+  w32 = 8.;
+  w32  = (w33-w32);
+  w32  = (w35*w32);
+  w45 -= w32;
+  w32  = (w28?w45:0);
+  w44 = casadi_fabs( w33 );
+  w38 = 32.;
+  w44 -= w38;
+  w44  = casadi_fmax(w14,w44);
+  w44  = (w40*w44);
+  w44  = casadi_fmin(w34,w44);
+  w38  = (w45*w33);
+  w38  = (w28?w38:0);
+  w38  = (w14<w38);
+  w44 *= w38;
+  w45 *= w44;
+  w28  = (w28?w45:0);
+  w32 -= w28;
+  w32  = (w35*w32);
+  w33 += w32;
+  if (res[7]) res[7][0] = w33;
+  w33 = wr11[2507];
+  w32 = w05[1];
+  w23 *= w32;
+  w23 *= w39;
+  w39 = 20.;
+  w39  = (w33-w39);
+  w39  = (w35*w39);
+  w23 -= w39;
+  w39  = (w30?w23:0);
+  w32 = casadi_fabs( w33 );
+  w28 = 80.;
+  w32 -= w28;
+  w32  = casadi_fmax(w14,w32);
+  w40 *= w32;
+  w34  = casadi_fmin(w34,w40);
+  w40  = (w23*w33);
+  w40  = (w30?w40:0);
+  w14  = (w14<w40);
+  w34 *= w14;
+  w23 *= w34;
+  w30  = (w30?w23:0);
+  w39 -= w30;
+  w39  = (w35*w39);
+  w33 += w39;
+  if (res[7]) res[7][1] = w33;
+  w33 = 1.6666666666666666e-04;
+  w39 = 5.0000000000000001e-04;
+  for (i=0, rr=w05, cr=w00, cs=wr25; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w03, cr=w04, cs=wr26; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w05, cs=w03; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w05, cs=w10; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w10, cs=w05; i<2; ++i) (*rr++)  = (w39*(*cs++));
+  for (i=0, rr=w10, cr=wr26, cs=w10; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (i=0, rr=w03, cs=w10; i<2; ++i) *rr++ = (2.* *cs++ );
+  for (i=0, rr=w03, cr=wr26, cs=w03; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (i=0, rr=w24, cs=wr26; i<2; ++i) (*rr++)  = (w39*(*cs++));
+  for (i=0, rr=w24, cr=wr25, cs=w24; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (i=0, rr=w24, cr=w00, cs=w24; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w29, cr=w04, cs=w10; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w24, cs=w29; i<2; ++i) (*rr++) += (*cs++);
+  w30  = (w39+w09);
+  for (i=0, rr=w29, cr=w08; i<2; ++i) (*rr++)  = ((*cr++)*w30);
+  for (i=0, rr=w29, cr=w07, cs=w29; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (i=0, rr=w29, cs=w29; i<2; ++i) *rr++ = sin( *cs++ );
+  for (i=0, rr=w29, cr=w06, cs=w29; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w24, cs=w29; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w02, cs=w24; i<2; ++i) (*rr++)  = (w39*(*cs++));
+  for (i=0, rr=w02, cr=wr26, cs=w02; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (i=0, rr=w46, cs=w02; i<2; ++i) *rr++ = (2.* *cs++ );
+  for (i=0, rr=w03, cs=w46; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w10, cs=w10; i<2; ++i) (*rr++)  = (w39*(*cs++));
+  for (i=0, rr=w10, cr=wr25, cs=w10; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (i=0, rr=w10, cr=w00, cs=w10; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w46, cr=w04, cs=w02; i<2; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  for (i=0, rr=w10, cs=w46; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w10, cs=w29; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w29, cs=w10; i<2; ++i) (*rr++)  = (w35*(*cs++));
+  for (i=0, rr=w29, cr=wr26, cs=w29; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (i=0, rr=w03, cs=w29; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w03, cs=w03; i<2; ++i) (*rr++)  = (w33*(*cs++));
+  for (i=0, rr=w03, cr=wr25, cs=w03; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  casadi_copy(w03, 2, res[8]);
+  for (i=0, rr=w24, cs=w24; i<2; ++i) *rr++ = (2.* *cs++ );
+  for (i=0, rr=w05, cs=w24; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w10, cs=w10; i<2; ++i) *rr++ = (2.* *cs++ );
+  for (i=0, rr=w05, cs=w10; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w02, cs=w02; i<2; ++i) (*rr++)  = (w35*(*cs++));
+  for (i=0, rr=w25, cr=wr25, cs=w02; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (i=0, rr=w00, cs=w25; i<2; ++i) (*rr++) *= (*cs++);
+  for (i=0, rr=w04, cs=w29; i<2; ++i) (*rr++) *= (*cs++);
+  for (i=0, rr=w00, cs=w04; i<2; ++i) (*rr++) += (*cs++);
+  w35 += w09;
+  for (i=0, rr=w08; i<2; ++i) (*rr++) *= w35;
+  for (i=0, rr=w07, cs=w08; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w07, cs=w07; i<2; ++i) *rr++ = sin( *cs++ );
+  for (i=0, rr=w06, cs=w07; i<2; ++i) (*rr++) *= (*cs++);
+  for (i=0, rr=w00, cs=w06; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w05, cs=w00; i<2; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w05, cs=w05; i<2; ++i) (*rr++)  = (w33*(*cs++));
+  for (i=0, rr=w26, cr=wr26, cs=w05; i<2; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  casadi_copy(w26, 2, res[9]);
   return 0;
 }
 
@@ -1153,8 +1737,16 @@ int rmfc_paper_step(rmfc_paper_state *state, const rmfc_paper_real qbar[], const
     arg[1] = xbar;
     arg[2] = &t;
     arg[3] = state->theta0;
-    res[0] = state->z_next;
-    res[1] = tau;
+    res[0] = tau;
+    res[1] = state->z_next + 4; /* 625 entries */
+    res[2] = state->z_next + 629; /* 625 entries */
+    res[3] = state->z_next + 1254; /* 1 entries */
+    res[4] = state->z_next + 1255; /* 625 entries */
+    res[5] = state->z_next + 1880; /* 625 entries */
+    res[6] = state->z_next + 2505; /* 1 entries */
+    res[7] = state->z_next + 2506; /* 2 entries */
+    res[8] = state->z_next + 0; /* 2 entries */
+    res[9] = state->z_next + 2; /* 2 entries */
     if (casadi_f0(arg, res, 0, state->w, 0) != 0) {
         return RMFC_PAPER_ERR_NONFINITE;
     }

@@ -17,10 +17,10 @@
 #define RMFC_PAPER_N_THETA 2502 /* adaptive parameters theta, n (2N + 1) */
 #define RMFC_PAPER_N_Z 2508 /* controller state z = [qM; qdM; theta; vartheta] */
 #define RMFC_PAPER_SAMPLE_TIME 0.001 /* s: the period one step advances */
-#define RMFC_PAPER_SZ_ARG 8 /* CasADi argument pointers (on the stack) */
-#define RMFC_PAPER_SZ_RES 3 /* CasADi result pointers (on the stack) */
+#define RMFC_PAPER_SZ_ARG 20 /* CasADi argument pointers (on the stack) */
+#define RMFC_PAPER_SZ_RES 13 /* CasADi result pointers (on the stack) */
 #define RMFC_PAPER_SZ_IW 0 /* CasADi integer work (in the state) */
-#define RMFC_PAPER_SZ_W 13994 /* CasADi real work (in the state) */
+#define RMFC_PAPER_SZ_W 1549 /* CasADi real work (in the state), slots packed by rmfc-codegen */
 
 /* Status codes of rmfc_paper_init and rmfc_paper_step. On any error of rmfc_paper_step, tau_out holds
  * zeros (the safe torque) and the controller state z is exactly as before the call. */
@@ -41,7 +41,7 @@ typedef struct {
 } rmfc_paper_params;
 
 /* One controller. z and theta0 are its state; the rest is scratch whose contents are
- * meaningless between calls. About 76044 bytes: give it static storage. */
+ * meaningless between calls. About 26264 bytes: give it static storage. */
 typedef struct {
     rmfc_paper_real z[RMFC_PAPER_N_Z];              /* qM, qdM, theta (joint-major), vartheta */
     const rmfc_paper_real *theta0;            /* from the params given to rmfc_paper_init */
