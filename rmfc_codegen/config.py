@@ -70,6 +70,12 @@ class Noise:
 
     Independent, white, uniform in [low, high] (the paper prints [-0.056, 0.05]); each sample
     is held for `period` seconds. `seed` makes a run repeatable to the byte.
+
+    period (open; project's choice) = 1 ms: "white" noise has to be held over some interval
+    in a simulation; 1 ms is a usual sensor/controller sample time, is far faster than the
+    arm (reference bandwidth ~3 rad/s) and is independent of the integration step, so a
+    step-convergence check halves the step on the SAME noise realisation (the step must
+    divide the period: 1/4, 1/8, 1/16 ms ...).
     """
 
     low: float = -0.056
@@ -87,7 +93,34 @@ class Adaptation:
     R_1 = diag(0.01 I_N, 32000 I_(N+1)), R_2 = diag(0.025 I_N, 20000 I_(N+1)).
     Open (project's choice, README "Open parameters"): d0, the box
     (beta_max, omega_min, omega_max, vartheta_max), eps_theta, r_vartheta, vartheta0.
-    Per-joint tuples have one entry per joint.
+    Per-joint tuples have one entry per joint. The defaults are for the paper's arm and
+    scenarios; each follows from a number of the nominal model or the noise, measured by
+    `rmfc_codegen.reproduce.design_numbers()` (docs/open-parameters.md has the runs):
+
+    - d0 = (0.84, 0.245): max |b^T P_i n| over the noise box, (|p21| + |p22|) * 0.056 with
+      b^T P_1 = (5, 10), b^T P_2 = (1.25, 3.125). Inside it s_i may be noise alone, so no
+      adaptation: without it the sampled tau s is biased under chatter, omega drifts to its
+      floor and tau grows. (1.2x that, (1.0, 0.3), tracked slightly worse.)
+    - omega_min = 0.01 > eps_theta, so ghat_i >= (omega_min - eps_theta) > 0 always.
+    - omega_max = (0.06, 0.25): max g0_i / min sum mu' along the reference path of the
+      nominal model, (0.052, 0.242), rounded up to two decimals: the smallest box in which
+      omega at its bound still gives ghat_i >= max g_i on the whole path, so ghat never
+      starts below g. It is the main lever: R_omega (32000, 20000) moves omega only ~1e-3 per
+      s, so ghat stays near its start, and omega0 ~ U(0, 2) clipped into this box (mostly at
+      the bound) is a rough bound on [H^-1]_ii built in. (0.1, 0.4) (2x, 1.65x) tracked for
+      seed 0 but not for seeds 1-3 (joint 2, 10-20 s RMS 0.11-0.17 rad: ghat_2 2-4x g_2).
+    - eps_theta = 0.005: projection layer, thin against omega_min (ghat stays positive) and
+      against beta_max and vartheta_max (parameters stay essentially in the box).
+    - beta_max = 100: 7x the largest |f0_i| (13.9 rad/s^2) along the path; only a guard.
+    - vartheta0 = (8, 20): 1.35 x max |z_i| / phi of the nominal model along the path
+      ((5.83, 14.75) -> (7.9, 19.9), rounded up); z_i = coupling [H^-1]_ij tau_j + [H^-1
+      Delta]_i. The real arm's |z| / phi is 1.2x the nominal's, so 1.35 covers vartheta* of
+      Assumption 1 with margin. Measured: 1.0x, (6, 15), fails the 0.1 rad residual on joint
+      2; 2x, (12, 30), tracks tighter but the nominal model's head start nearly vanishes and
+      torque peaks grow; larger is also stiffer (the tanh layer's pole grows with vartheta).
+    - vartheta_max = 4 vartheta0 = (32, 80): room to adapt (runs end near (19, 25)).
+    - r_vartheta = (1, 1): vartheta moves at phi varphi s ~ a few per second outside the dead
+      zone: it settles within the first 2-10 s of the run.
     """
 
     q_weight: tuple[float, ...] = (10.0, 10.0)
@@ -97,11 +130,11 @@ class Adaptation:
     r_beta: tuple[float, ...] = (0.01, 0.025)
     r_omega: tuple[float, ...] = (32000.0, 20000.0)
     r_vartheta: tuple[float, ...] = (1.0, 1.0)
-    d0: tuple[float, ...] = (1.0, 0.3)
+    d0: tuple[float, ...] = (0.84, 0.245)
     eps_theta: float = 0.005
     beta_max: tuple[float, ...] = (100.0, 100.0)
     omega_min: tuple[float, ...] = (0.01, 0.01)
-    omega_max: tuple[float, ...] = (0.1, 0.4)
+    omega_max: tuple[float, ...] = (0.06, 0.25)
     vartheta0: tuple[float, ...] = (8.0, 20.0)
     vartheta_max: tuple[float, ...] = (32.0, 80.0)
 

@@ -1,0 +1,96 @@
+"""`rmfc paper`: the paper's four scenarios reproduce (spec Section 7), and the outputs have
+the documented form. The four 20 s runs happen once, in a module fixture, with the default
+(fastest) backend and step."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rmfc_codegen import reproduce as rp
+from rmfc_codegen.cli import main
+
+
+@pytest.fixture(scope="module")
+def paper_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    summaries = rp.reproduce(out, progress=False)
+    return out, {s["scenario"]: s for s in summaries}
+
+
+def test_all_scenarios_track_after_10_s(paper_run):
+    _, by_name = paper_run
+    assert set(by_name) == set(rp.SCENARIOS)
+    for name, s in by_name.items():
+        assert all(v < 0.1 for v in s["rms"]["10-20"]), (name, s["rms"])
+        assert s["theta_in_box"], name
+        assert min(s["min_ghat"]) > 0, name
+
+
+@pytest.mark.parametrize("kind", ["clean", "noise"])
+def test_nominal_model_converges_faster(paper_run, kind):
+    _, by_name = paper_run
+    nominal = by_name[f"nominal-{kind}"]["rms"]["2-10"]
+    random = by_name[f"random-{kind}"]["rms"]["2-10"]
+    assert all(a < b for a, b in zip(nominal, random, strict=True)), (nominal, random)
+
+
+def test_summary_json_schema(paper_run):
+    out, _ = paper_run
+    data = json.loads((out / "summary.json").read_text())
+    assert [d["scenario"] for d in data] == list(rp.SCENARIOS)
+    for d in data:
+        assert set(d) == {"scenario", "rms", "max_abs", "max_tau", "min_ghat", "theta_in_box"}
+        for key in ("rms", "max_abs"):
+            assert set(d[key]) == {"0-2", "2-10", "10-20"}
+            for v in d[key].values():
+                assert len(v) == 2 and all(isinstance(x, float) and x >= 0 for x in v)
+        assert len(d["max_tau"]) == 2 and len(d["min_ghat"]) == 2
+        assert isinstance(d["theta_in_box"], bool)
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["step"] == rp.DEFAULT_STEP and meta["horizon"] == 20.0
+    assert meta["scenarios"]["nominal-clean"]["fit"]["success"] is True
+
+
+def test_results_and_figures_written(paper_run):
+    out, _ = paper_run
+    for name in rp.SCENARIOS:
+        with np.load(out / name / "results.npz") as z:
+            for key in ("t", "q", "qd", "qM", "qdM", "tau", "vartheta", "theta0", "theta_final"):
+                assert key in z.files
+            assert z["t"][0] == 0.0 and z["t"][-1] == pytest.approx(20.0)
+            assert z["q"].shape == (len(z["t"]), 2) and z["theta0"].shape == (2502,)
+            assert np.array_equal(z["q"][0], z["qM"][0])  # q(0) = qM(0)
+    for fig in ("fig5_reference.png", "fig6_tracking_clean.png", "fig7_tracking_noise.png"):
+        data = (out / fig).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_same_seed_same_arrays_other_seed_differs():
+    def run(seed):
+        r = rp.run_scenarios(["nominal-noise"], horizon=0.25, seed=seed)[0]
+        return r.trajectory, r.theta0
+
+    (a, th_a), (b, th_b), (c, th_c) = run(3), run(3), run(4)
+    assert np.array_equal(th_a, th_b) and np.array_equal(a.q, b.q)
+    assert np.array_equal(a.tau, b.tau)
+    assert not np.array_equal(th_a, th_c) and not np.array_equal(a.q, c.q)
+
+
+def test_cli_rejects_bad_input(capsys):
+    assert main(["paper", "--out", "unused", "--step", "3e-4", "--horizon", "1"]) == 2
+    assert "whole multiple" in capsys.readouterr().err
+    assert main(["paper", "--out", "unused", "--seed", "-1"]) == 2
+    assert "--seed" in capsys.readouterr().err
+
+
+def test_window_stats_on_a_known_signal():
+    t = np.linspace(0.0, 20.0, 20001)
+    err = np.stack([np.where(t < 2, 3.0, 1.0), np.where(t >= 10, -2.0, 0.0)], axis=1)
+    rms, peak = rp.window_stats(t, err)
+    assert rms["0-2"] == [3.0, 0.0] and rms["2-10"] == [1.0, 0.0]
+    assert rms["10-20"] == [1.0, 2.0] and peak["10-20"] == [1.0, 2.0]
+    short = rp.window_stats(t[:2001], err[:2001])[0]  # a 2 s run never gets into 2-10 s
+    assert short["2-10"] is None and short["10-20"] is None
