@@ -99,8 +99,9 @@ class Adaptation:
 
     - d0 = (0.84, 0.245): max |b^T P_i n| over the noise box, (|p21| + |p22|) * 0.056 with
       b^T P_1 = (5, 10), b^T P_2 = (1.25, 3.125). Inside it s_i may be noise alone, so no
-      adaptation: without it the sampled tau s is biased under chatter, omega drifts to its
-      floor and tau grows. (1.2x that, (1.0, 0.3), tracked slightly worse.)
+      adaptation. Measured without it (d0 = 0, 20 s, noise): omega drifts down (min ghat_1
+      0.070 vs 0.121) and torque peaks double, though the arm still tracks; 1.2x that,
+      (1.0, 0.3), tracked slightly worse.
     - omega_min = 0.01 > eps_theta, so ghat_i >= (omega_min - eps_theta) > 0 always.
     - omega_max = (0.06, 0.25): max g0_i / min sum mu' along the reference path of the
       nominal model, (0.052, 0.242), rounded up to two decimals: the smallest box in which
@@ -118,7 +119,7 @@ class Adaptation:
       Assumption 1 with margin. Measured: 1.0x, (6, 15), fails the 0.1 rad residual on joint
       2; 2x, (12, 30), tracks tighter but the nominal model's head start nearly vanishes and
       torque peaks grow; larger is also stiffer (the tanh layer's pole grows with vartheta).
-    - vartheta_max = 4 vartheta0 = (32, 80): room to adapt (runs end near (19, 25)).
+    - vartheta_max = 4 vartheta0 = (32, 80): room to adapt (paper runs end at <= (14, 24)).
     - r_vartheta = (1, 1): vartheta moves at phi varphi s ~ a few per second outside the dead
       zone: it settles within the first 2-10 s of the run.
     """

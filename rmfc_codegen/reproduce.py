@@ -13,7 +13,7 @@ figures `fig5_reference.png`, `fig6_tracking_clean.png`, `fig7_tracking_noise.pn
 
 Seeds: `seed` draws the random theta0 and the "near" training points of the nominal fit; the
 measurement noise uses `seed` too (config.noise.seed is replaced by it), so one seed fixes a
-run to the byte. Default step 1/16 ms: see `DEFAULT_STEP` and docs/open-parameters.md.
+run to the byte. Default step 1/32 ms: see `DEFAULT_STEP` and docs/open-parameters.md.
 """
 
 from __future__ import annotations
@@ -246,14 +246,14 @@ def run_scenarios(
 
 
 def default_step(config: RMFCConfig) -> float:
-    """The default integration step, 1/16 ms: the largest power-of-two fraction of the 1 ms
-    noise period at which halving the step changes every RMS figure above 5 mrad by < 5 %
-    (docs/open-parameters.md, "Integration step")."""
+    """The default integration step, 1/32 ms: halving it changes every RMS figure above
+    ~3 mrad by < 5 % (docs/open-parameters.md, "Integration step"); the closed loop is too
+    stiff inside the tanh layer for RK4 to converge faster than O(h)."""
     del config
     return DEFAULT_STEP
 
 
-DEFAULT_STEP = 6.25e-5
+DEFAULT_STEP = 3.125e-5
 
 
 def write_outputs(out: Path, results: Sequence[ScenarioResult], meta: dict) -> None:

@@ -1,6 +1,7 @@
 """`rmfc paper`: the paper's four scenarios reproduce (spec Section 7), and the outputs have
 the documented form. The four 20 s runs happen once, in a module fixture, with the default
-(fastest) backend and step."""
+(fastest) backend, at twice the default step to halve the time: the criteria hold with wide
+margins at every step from 1 ms to 1/64 ms (docs/open-parameters.md, "Integration step")."""
 
 from __future__ import annotations
 
@@ -12,11 +13,13 @@ import pytest
 from rmfc_codegen import reproduce as rp
 from rmfc_codegen.cli import main
 
+TEST_STEP = 2 * rp.DEFAULT_STEP
+
 
 @pytest.fixture(scope="module")
 def paper_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
-    summaries = rp.reproduce(out, progress=False)
+    summaries = rp.reproduce(out, step=TEST_STEP, progress=False)
     return out, {s["scenario"]: s for s in summaries}
 
 
@@ -50,7 +53,7 @@ def test_summary_json_schema(paper_run):
         assert len(d["max_tau"]) == 2 and len(d["min_ghat"]) == 2
         assert isinstance(d["theta_in_box"], bool)
     meta = json.loads((out / "run.json").read_text())
-    assert meta["step"] == rp.DEFAULT_STEP and meta["horizon"] == 20.0
+    assert meta["step"] == TEST_STEP and meta["horizon"] == 20.0
     assert meta["scenarios"]["nominal-clean"]["fit"]["success"] is True
 
 
