@@ -15,6 +15,7 @@ from .arm import (
     DHLink,
     PlanarLink,
     arm_from_mapping,
+    arm_path,
     arm_to_mapping,
     check_file,
     load_arm,
@@ -27,6 +28,6 @@ from .urdf import load_any, load_urdf  # noqa: F401  (arms helper: URDF import)
 
 __all__ = [
     "JOINT_TYPES", "KINDS", "Arm", "ArmError", "DHLink", "DeriveStats", "Dynamics",
-    "PlanarLink", "arm_from_mapping", "arm_to_mapping", "check_file", "derive_dynamics",
+    "PlanarLink", "arm_from_mapping", "arm_path", "arm_to_mapping", "check_file", "derive_dynamics",
     "load_arm", "paper_arm", "shipped_arm", "shipped_arms",
 ]

@@ -397,6 +397,15 @@ def shipped_arms() -> list[str]:
     return sorted(p.stem for p in ARMS_DIR.glob("*.toml"))
 
 
+def arm_path(spec: str | Path) -> Path:
+    """The file an ARM argument names: a path as given, or a shipped arm's file by name
+    (``paper_2link``, ``ur5_like``, ...) when no such path exists."""
+    path = Path(spec)
+    if not path.exists() and str(spec) in shipped_arms():
+        return ARMS_DIR / f"{spec}.toml"
+    return path
+
+
 def shipped_arm(name: str) -> Arm:
     """Load a shipped arm by name, e.g. ``shipped_arm("ur5_like")``."""
     path = ARMS_DIR / f"{name}.toml"

@@ -11,18 +11,10 @@ import sys
 import time
 from pathlib import Path
 
-from .arm import ARMS_DIR, Arm, ArmError, check_file, shipped_arms
+from .arm import Arm, ArmError, arm_path, check_file, shipped_arms
 from .dynamics import derive_dynamics
 from .model import to_latex
 from .urdf import load_any, load_urdf
-
-
-def _resolve(spec: str) -> Path:
-    """A path, or the name of a shipped arm (``paper_2link``, ``ur5_like``, ...)."""
-    path = Path(spec)
-    if not path.exists() and spec in shipped_arms():
-        return ARMS_DIR / f"{spec}.toml"
-    return path
 
 
 def add_commands(sub: argparse._SubParsersAction, user_error: type[Exception]) -> None:
@@ -55,7 +47,7 @@ def add_commands(sub: argparse._SubParsersAction, user_error: type[Exception]) -
 def _check(args: argparse.Namespace) -> int:
     bad = 0
     for spec in args.arms:
-        path = _resolve(spec)
+        path = arm_path(spec)
         problems = _problems(path)
         if problems:
             bad += 1
@@ -89,7 +81,7 @@ def _write(path: str, text: str, user_error: type[Exception], what: str) -> None
 
 def _derive(args: argparse.Namespace, user_error: type[Exception]) -> int:
     try:
-        arm: Arm = load_any(_resolve(args.arm))
+        arm: Arm = load_any(arm_path(args.arm))
     except ArmError as exc:
         raise user_error(str(exc)) from None
     start = time.perf_counter()

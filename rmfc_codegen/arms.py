@@ -812,12 +812,9 @@ def format_summary(summary: Mapping[str, Any], first: np.ndarray, last: np.ndarr
 
 def resolve_arm(spec: str) -> Path:
     """A path (.toml or .urdf), or the name of a shipped arm (``planar_3link``, ...)."""
-    from derive.arm import ARMS_DIR, shipped_arms
+    from derive import arm_path
 
-    path = Path(spec)
-    if not path.exists() and spec in shipped_arms():
-        return ARMS_DIR / f"{spec}.toml"
-    return path
+    return arm_path(spec)
 
 
 def _common_arguments(p: Any) -> None:

@@ -1438,7 +1438,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="write the RMFC of an arm as an embedded C99 package",
         description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("arm", help="arm description (TOML)")
+    p.add_argument("arm", help="arm file (.toml or .urdf) or the name of a shipped arm")
     p.add_argument("--out", required=True, help="output directory (created)")
     p.add_argument("--precision", choices=PRECISIONS, default="double")
     p.add_argument(
@@ -1458,7 +1458,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_export_c(args: argparse.Namespace) -> int:
     """Load the arm, export, write the files, print what was written."""
-    from derive import ArmError, load_arm
+    from derive import ArmError, arm_path, load_any
     from rmfc_codegen.cli import UserError
 
     options = validate_options(
@@ -1471,11 +1471,11 @@ def cmd_export_c(args: argparse.Namespace) -> int:
             theta0=args.theta0,
         )
     )
-    path = Path(args.arm)
+    path = arm_path(args.arm)
     if not path.is_file():
-        raise UserError(f"arm: no such file {str(path)!r}")
+        raise UserError(f"arm: no such file or shipped arm {args.arm!r}")
     try:
-        arm = load_arm(path)
+        arm = load_any(path)
     except ArmError as exc:
         raise UserError(str(exc)) from None
     files = export_package(arm, path.name, options)

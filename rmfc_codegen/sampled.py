@@ -250,7 +250,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="sampled-data closed loop: CVODES plant, controller once per sample period",
         description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("arm", help="arm description (TOML) of the plant")
+    p.add_argument("arm", help="arm file (.toml or .urdf) or shipped arm name of the plant")
     p.add_argument("--horizon", type=float, default=20.0, help="simulated time in s")
     p.add_argument("--controller", choices=("exported", "casadi"), default="exported")
     p.add_argument("--precision", choices=export.PRECISIONS, default="double")
@@ -265,7 +265,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_sampled(args: argparse.Namespace) -> int:
     """Run the sampled-data loop, print the tracking error, optionally write a CSV."""
-    from derive import ArmError, derive_dynamics, load_arm
+    from derive import ArmError, arm_path, derive_dynamics, load_any
     from rmfc_codegen import export
     from rmfc_codegen.build import build_controller
     from rmfc_codegen.cli import UserError
@@ -284,11 +284,11 @@ def cmd_sampled(args: argparse.Namespace) -> int:
         raise UserError(f"--horizon: {args.horizon!r} s must be in (0, 1e4] s")
     if args.controller == "casadi" and args.precision != "double":
         raise UserError("--precision: the CasADi controller runs in double only")
-    path = Path(args.arm)
+    path = arm_path(args.arm)
     if not path.is_file():
-        raise UserError(f"arm: no such file {str(path)!r}")
+        raise UserError(f"arm: no such file or shipped arm {args.arm!r}")
     try:
-        arm = load_arm(path)
+        arm = load_any(path)
     except ArmError as exc:
         raise UserError(str(exc)) from None
     config = export.config_for(arm, options)
