@@ -6,7 +6,11 @@ Every law is a small pure function from MX expressions to MX expressions; `build
 and `build_closed_loop` assemble them once into Functions. The closed loop computes the
 firing strengths once per call and shares them between the control law and the adaptation
 law, and all rule-level work is vectorised (dot products with slices of theta), so the
-generated C is loops over N and its size does not grow with N.
+generated C is loops over N and its size does not grow with N. A joint inside its dead zone
+skips its rule-level adaptation (a short-circuiting switch; the derivatives are exactly 0
+there), and the C is generated from a second formulation of rhs/outputs whose rule sums run
+in one fused pass (`ordered_sums`); every formulation performs the same floating-point
+operations in the same order, so all give the same bits.
 
 Layout (joint-major): theta = [theta_1; ..; theta_n], theta_i = [beta_i (N); omega_i (N+1)];
 closed-loop state x = [q; qd; qM; qdM; theta; vartheta] (n_x = 4n + n(2N+1) + n).
@@ -30,7 +34,7 @@ from rmfc_codegen.config import (
     RMFCConfig,
     validate_config,
 )
-from rmfc_codegen.fuzzy import RuleBase, firing_strengths, phi_term, rule_base
+from rmfc_codegen.fuzzy import RuleBase, firing_strengths, phi_summands, rule_base
 
 # A plant is anything that maps (q, qd, tau, t) to qdd on CasADi symbols.
 PlantFn = Callable[[ca.MX, ca.MX, ca.MX, ca.MX], ca.MX]
@@ -183,28 +187,98 @@ def controller_terms(
     config: RMFCConfig,
     base: RuleBase,
     lyap: np.ndarray,
+    *,
+    fused_sums: bool = False,
 ) -> ControllerTerms:
-    """Firing strengths, phi, s, varphi, ell, fhat, ghat and tau (eqs. 13-15, spec Section 3)."""
+    """Firing strengths, phi, s, varphi, ell, fhat, ghat and tau (eqs. 13-15, spec Section 3).
+
+    fused_sums: the rule sums (fhat, ghat, phi) as one `ordered_sums` pass instead of one
+    dot / 1-norm each: the same bits and ~1 us faster per compiled rhs, but in CasADi's VM,
+    which interprets the kernel's SX instructions one by one, a simulation takes twice as
+    long; so the closed loop uses it only for generated C (`ClosedLoop.rhs_codegen`)."""
     n = config.n
     lay = _Layout(n, base.rules())
     qbar, qdbar = xbar[:n], xbar[n:]
     mu = firing_strengths(xbar, config.labels, base)
-    phis = [phi_term(m) for m in mu]
-    phi = ca.vertcat(*phis) if not base.shared else ca.repmat(phis[0], n, 1)
+    rules = lay.rules
+    beta = [lay.beta(theta, i) for i in range(n)]
+    omega = [lay.omega(theta, i) for i in range(n)]
+    # fhat_i = beta_i . mu, ghat_i = omega_i[:N] . mu + omega_i[N] (= omega_i . [mu; 1]
+    # without forming [mu; 1]: the same sum in the same order, entry N times 1 exact), and
+    # phi (a 1-norm per distinct mu): 3n sums over N (2n + 1 for the grid's shared mu).
+    pairs = [(beta[i], mu[i]) for i in range(n)] + [(omega[i][:rules], mu[i]) for i in range(n)]
+    summands = _shared([phi_summands(m) for m in mu], mu)
+    first = [next(j for j in range(i + 1) if summands[j] is summands[i]) for i in range(n)]
+    distinct = sorted(set(first))
+    pairs += [(summands[j], None) for j in distinct]
+    sums = ordered_sums(pairs, rules) if fused_sums else [_sum(x, y) for x, y in pairs]
+    fhat = ca.vertcat(*sums[:n])
+    ghat = ca.vertcat(*[sums[n + i] + omega[i][rules] for i in range(n)])
+    phi = ca.vertcat(*[sums[2 * n + distinct.index(first[i])] for i in range(n)])
     s = sliding_variable(qbar - qm, qdbar - qdm, lyap)
     varphi = ca.tanh(s * phi / config.adaptation.eps)
     ell = synthesis_input(qbar, qdbar, t, config.reference)
-    # fhat_i = beta_i . mu, ghat_i = omega_i . [mu; 1]; a loop over joints, not rules. Each
-    # slice and [mu; 1] is formed once and shared with the adaptation law (each is a copy
-    # of N numbers in generated C).
-    mu_prime = _shared([ca.vertcat(m, 1) for m in mu], mu)
-    beta = [lay.beta(theta, i) for i in range(n)]
-    omega = [lay.omega(theta, i) for i in range(n)]
-    fhat = ca.vertcat(*[ca.dot(beta[i], mu[i]) for i in range(n)])
-    ghat = ca.vertcat(*[ca.dot(omega[i], mu_prime[i]) for i in range(n)])
+    mu_prime = _shared([ca.vertcat(m, 1) for m in mu], mu)  # (kept for ControllerTerms)
     a_lr = varphi * vartheta
     tau = control_law(ell, fhat, ghat, a_lr, phi)
     return ControllerTerms(mu, mu_prime, beta, omega, phi, s, varphi, ell, fhat, ghat, tau)
+
+
+# Entries per call of `ordered_sums`'s kernel (the kernel's C grows with it, not with N).
+# Paper arm's compiled rhs in the dead zone (gcc -O2 -march=native, CPU time): five separate
+# sums 4.1 us; fused, k = 5: 4.2 us (call overhead), 25: 2.9 us, 125: 3.8 us (too long a
+# straight line for the CPU to overlap the chains).
+SUM_CHUNK = 25
+
+
+def _sum(x: ca.MX, y: ca.MX | None) -> ca.MX:
+    """x . y, or the 1-norm of x where y is None (each summed from entry 0 up)."""
+    return ca.norm_1(x) if y is None else ca.dot(x, y)
+
+
+def ordered_sums(terms: list[tuple[ca.MX, ca.MX | None]], length: int) -> list[ca.MX]:
+    """`_sum(x, y)` for each (x, y) of `terms` (vectors of `length` entries), each summed from
+    entry 0 up with the accumulator starting at 0, exactly as casadi_dot / casadi_norm_1 do
+    (so the same bits), but in one pass: an SX kernel on chunks of k = SUM_CHUNK entries
+    (straight-line code with the sums' dependency chains side by side, for the CPU to
+    overlap) folded over the chunks with mapaccum, then one on the remaining entries.
+    Separate sums run their chains of N dependent adds one after another."""
+    vectors: list[ca.MX] = []
+    for pair in terms:
+        for v in pair:
+            if v is not None and all(v is not u for u in vectors):
+                vectors.append(v)
+    k = min(SUM_CHUNK, length)
+    count, rest = divmod(length, k)
+    acc = ca.MX.zeros(len(terms))
+    if count:
+        kernel = _sums_kernel(terms, vectors, k)
+        fold = kernel.mapaccum("sums", count) if count > 1 else kernel
+        out = fold(acc, *[ca.reshape(v[: count * k], k, count) for v in vectors])
+        acc = out[:, -1] if count > 1 else out
+    if rest:
+        acc = _sums_kernel(terms, vectors, rest)(acc, *[v[count * k :] for v in vectors])
+    return [acc[p] for p in range(len(terms))]
+
+
+def _sums_kernel(
+    terms: list[tuple[ca.MX, ca.MX | None]], vectors: list[ca.MX], k: int
+) -> ca.Function:
+    """(acc, chunk of each vector) -> acc advanced over the chunk's k entries, in order."""
+    acc = ca.SX.sym("acc", len(terms))
+    syms = [ca.SX.sym(f"v{j}", k) for j in range(len(vectors))]
+
+    def sym(v: ca.MX) -> ca.SX:  # by identity: MX == builds an expression
+        return syms[next(j for j, u in enumerate(vectors) if u is v)]
+
+    out = []
+    for p, (x, y) in enumerate(terms):
+        sx, sy = sym(x), None if y is None else sym(y)
+        a = acc[p]
+        for j in range(k):
+            a = a + (ca.fabs(sx[j]) if sy is None else sx[j] * sy[j])
+        out.append(a)
+    return ca.Function(f"sums_chunk{k}", [acc] + syms, [ca.vertcat(*out)])
 
 
 def _shared(values: list[ca.MX], keys: list[ca.MX]) -> list[ca.MX]:
@@ -215,6 +289,56 @@ def _shared(values: list[ca.MX], keys: list[ca.MX]) -> list[ca.MX]:
         same = next((j for j in range(i) if keys[j] is key), None)
         out.append(values[i] if same is None else out[same])
     return out
+
+
+def parameter_derivative(
+    v: ca.MX, v0: ca.MX, m: ca.MX, a: ca.MX, b: ca.MX, lower: float, upper: float, eps: float
+) -> ca.MX:
+    """proj(m a - b (v - v0)) (eqs. 24-27): raw_beta_i / raw_omega_i of `adaptation_law`
+    with the scalar gains hoisted (beta: m = mu, a = gate s_i / r_beta_i,
+    b = gate sigma1 / r_beta_i; omega: m = [mu; 1], a = gate tau_i s_i / r_omega_i,
+    b = gate sigma1 / r_omega_i), then the projection onto [lower, upper]."""
+    return projection(v, m * a - b * (v - v0), lower, upper, eps)
+
+
+class _GatedRules:
+    """The N-vector `parameter_derivative` behind a short-circuiting switch on the dead
+    zone's gate: inside the dead zone the derivative is exactly 0 (`dead_zone`), so the
+    ~15 vector passes over N are skipped (a fill with zeros instead), in the VM and in the
+    generated C (an `if` around two calls; inputs are passed as pointers, not copied).
+    The active branch is the same MX vector passes as before, so the same bits. (An SX
+    kernel mapped over chunks of k rules, as export.embedded_step uses, was no faster in
+    the compiled rhs: 8.5 us (k = 5) and 8.4 us (k = 25) against 8.6 us per rhs with both
+    joints active, gcc -O2 -march=native: the MX passes vectorise; and the VM would call
+    it N/k times.) One switch per parameter box, built on first use."""
+
+    def __init__(self, rules: int, eps: float):
+        self.rules, self.eps = rules, eps
+        self._switch: dict[tuple[float, float], ca.Function] = {}
+
+    def _make(self, box: tuple[float, float]) -> ca.Function:
+        j = len(self._switch)
+        v, v0, m = (ca.MX.sym(name, self.rules) for name in ("v", "v0", "m"))
+        a, b = ca.MX.sym("a"), ca.MX.sym("b")
+        dot = parameter_derivative(v, v0, m, a, b, box[0], box[1], self.eps)
+        update = ca.Function(f"rules_dot{j}", [v, v0, m, a, b], [dot])
+        still = ca.Function(f"rules_still{j}", [v, v0, m, a, b], [ca.MX.zeros(self.rules)])
+        return ca.Function.if_else(f"rules_block{j}", update, still)
+
+    def __call__(
+        self,
+        gate: ca.MX,
+        v: ca.MX,
+        v0: ca.MX,
+        m: ca.MX,
+        a: ca.MX,
+        b: ca.MX,
+        box: tuple[float, float],
+    ) -> ca.MX:
+        """proj(m a - b (v - v0)) where gate is 1, else 0 (v, v0, m: N-vectors)."""
+        if box not in self._switch:
+            self._switch[box] = self._make(box)
+        return self._switch[box](gate, v, v0, m, a, b)
 
 
 def adaptation_law(
@@ -232,27 +356,34 @@ def adaptation_law(
     then the projection onto the box and the dead zone. theta is the one `terms` was built
     from (its slices terms.beta, terms.omega)."""
     lay = _Layout(n, rules)
+    kernels = _GatedRules(rules, ad.eps_theta)
     theta_dot, vartheta_dot = [], []
     for i in range(n):
         s_i, tau_i, mu = terms.s[i], tau[i], terms.mu[i]
         beta, omega = terms.beta[i], terms.omega[i]
         beta0, omega0 = lay.beta(theta0, i), lay.omega(theta0, i)
-        # Scalar gains first (dead zone and R_i^-1 folded in), then one pass per vector op.
+        # Scalar gains first (dead zone and R_i^-1 folded in), then the vector passes of
+        # beta and omega's rule entries behind the gate's switch; omega's last entry (the
+        # always-firing rule, m = 1, times 1 exact) and vartheta as scalars.
         gate = dead_zone(s_i, ad.d0[i])
-        raw_beta = mu * (gate * s_i / ad.r_beta[i]) - (gate * ad.sigma1 / ad.r_beta[i]) * (
-            beta - beta0
+        a_beta, b_beta = gate * s_i / ad.r_beta[i], gate * ad.sigma1 / ad.r_beta[i]
+        a_omega = gate * tau_i * s_i / ad.r_omega[i]
+        b_omega = gate * ad.sigma1 / ad.r_omega[i]
+        beta_box = (-ad.beta_max[i], ad.beta_max[i])
+        omega_box = (ad.omega_min[i], ad.omega_max[i])
+        theta_dot.append(kernels(gate, beta, beta0, mu, a_beta, b_beta, beta_box))
+        theta_dot.append(
+            kernels(gate, omega[:rules], omega0[:rules], mu, a_omega, b_omega, omega_box)
         )
-        raw_omega = terms.mu_prime[i] * (gate * tau_i * s_i / ad.r_omega[i]) - (
-            gate * ad.sigma1 / ad.r_omega[i]
-        ) * (omega - omega0)
+        theta_dot.append(
+            parameter_derivative(
+                omega[rules], omega0[rules], 1.0, a_omega, b_omega, *omega_box, ad.eps_theta
+            )
+        )
         raw_vartheta = (
             gate
             * (terms.phi[i] * terms.varphi[i] * s_i - ad.sigma2 * (vartheta[i] - ad.vartheta0[i]))
             / ad.r_vartheta[i]
-        )
-        theta_dot.append(projection(beta, raw_beta, -ad.beta_max[i], ad.beta_max[i], ad.eps_theta))
-        theta_dot.append(
-            projection(omega, raw_omega, ad.omega_min[i], ad.omega_max[i], ad.eps_theta)
         )
         vartheta_dot.append(
             projection(
@@ -372,7 +503,8 @@ def as_plant(plant: object) -> PlantFn:
 class ClosedLoop:
     """Closed loop of plant + RMFC: rhs(x, t, noise, p) -> xdot and
     outputs(x, t, noise, p) -> [tau (n); ghat (n); box_violation (1)], with p = theta0;
-    box_violation(x) -> scalar. The slices index x."""
+    box_violation(x) -> scalar. The slices index x. rhs_codegen / outputs_codegen: the same
+    Functions (same bits) formulated for generated C, fast there but slow in the VM."""
 
     controller: Controller
     config: RMFCConfig
@@ -387,6 +519,10 @@ class ClosedLoop:
     qdM: slice
     theta: slice
     vartheta: slice
+    # rhs and outputs again, formulated for generated C (`controller_terms(fused_sums=True)`):
+    # same inputs, outputs and bits; rmfc_codegen.generate uses them where present.
+    rhs_codegen: ca.Function | None = None
+    outputs_codegen: ca.Function | None = None
 
 
 def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
@@ -395,7 +531,7 @@ def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
     reference model, and the adaptation law. `plant` as in `as_plant`."""
     controller = build_controller(config)
     accel = as_plant(plant)
-    n, rules, n_theta = config.n, controller.rules, controller.n_theta
+    n, n_theta = config.n, controller.n_theta
     joints = getattr(plant, "n", None)
     if isinstance(plant, ca.Function):
         joints = plant.size1_in(0)
@@ -403,8 +539,29 @@ def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
         raise ValueError(f"plant has {joints} joints: the configuration has n = {n}")
     sl = _state_slices(n, n_theta)
     n_x = sl["vartheta"].stop
+    # Twice: for CasADi's VM (separate sums) and for generated C (fused sums), same bits.
+    fns = [_loop_functions(config, controller, accel, sl, fused) for fused in (False, True)]
+    (rhs, outputs, bv_fn), (rhs_c, outputs_c, _) = fns
+    return ClosedLoop(
+        controller=controller,
+        config=config,
+        n_x=n_x,
+        n_p=n * n_theta,
+        rhs=rhs,
+        outputs=outputs,
+        box_violation=bv_fn,
+        **sl,
+        rhs_codegen=rhs_c,
+        outputs_codegen=outputs_c,
+    )
 
-    x = ca.MX.sym("x", n_x)
+
+def _loop_functions(
+    config: RMFCConfig, controller: Controller, accel: PlantFn, sl: dict[str, slice], fused: bool
+) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """(rhs, outputs, box_violation) of the closed loop, the rule sums fused or not."""
+    n, rules, n_theta = config.n, controller.rules, controller.n_theta
+    x = ca.MX.sym("x", sl["vartheta"].stop)
     t = ca.MX.sym("t")
     noise = ca.MX.sym("noise", 2 * n)
     theta0 = ca.MX.sym("p", n * n_theta)
@@ -413,7 +570,16 @@ def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
     xbar = ca.vertcat(q, qd) + noise
 
     terms = controller_terms(
-        xbar, qm, qdm, theta, vartheta, t, config, controller.rule_base, controller.P
+        xbar,
+        qm,
+        qdm,
+        theta,
+        vartheta,
+        t,
+        config,
+        controller.rule_base,
+        controller.P,
+        fused_sums=fused,
     )
     theta_dot, vartheta_dot = adaptation_law(
         terms, vartheta, theta0, terms.tau, config.adaptation, n, rules
@@ -428,16 +594,7 @@ def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
         "outputs", [x, t, noise, theta0], [ca.vertcat(terms.tau, terms.ghat, bv)], names_in, ["y"]
     )
     bv_fn = ca.Function("box_violation", [x], [bv], ["x"], ["box_violation"])
-    return ClosedLoop(
-        controller=controller,
-        config=config,
-        n_x=n_x,
-        n_p=n * n_theta,
-        rhs=rhs,
-        outputs=outputs,
-        box_violation=bv_fn,
-        **sl,
-    )
+    return rhs, outputs, bv_fn
 
 
 def _state_slices(n: int, n_theta: int) -> dict[str, slice]:

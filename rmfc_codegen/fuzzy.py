@@ -116,7 +116,12 @@ def phi_term(mu: ca.MX) -> ca.MX:
     guards against mu_j rounding slightly above 1. The terms are >= 0, so their sum is their
     1-norm: one pass over N in generated C, where sum1 fills a row of ones and multiplies.
     """
-    return ca.norm_1(ca.sqrt(ca.fmax(0, mu - mu**2)))
+    return ca.norm_1(phi_summands(mu))
+
+
+def phi_summands(mu: ca.MX) -> ca.MX:
+    """The terms sqrt(mu_j (1 - mu_j)) of `phi_term`, summed there in index order."""
+    return ca.sqrt(ca.fmax(0, mu - mu**2))
 
 
 # --- consequent side of one rule (NumPy; reference formulas for the tests and the docs) ---

@@ -11,6 +11,8 @@ What is generated (every name carries the prefix, default "rmfc"):
   period of the controller (RK4 of [qM, qdM, theta, vartheta] with the measurement and tau
   held, tau computed at the start of the period). All with CasADi's calling convention
   `int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)`.
+- `<p>_tau_ghat(x, t, noise, p) -> [tau; ghat]`: outputs without the box violation, what
+  the driver's records call.
 - `<p>_drive(...)`: classical RK4 over many steps in C (no Python per step), noise held per
   noise period, decimated records [q, qd, qM, qdM, vartheta, tau, ghat] and the largest box
   violation over every step (`driver_source` documents the arguments). Its arithmetic is the
@@ -187,6 +189,16 @@ def controller_step_function(controller: object, sample_period: float, name: str
     )
 
 
+def tau_ghat_function(outputs: ca.Function, n: int, name: str) -> ca.Function:
+    """`tau_ghat(x, t, noise, p)`: the first 2n entries [tau; ghat] of `outputs`, its MX graph
+    inlined so that CasADi keeps only the nodes they need. The driver's records need no box
+    violation (it checks the box after every step itself), and in `outputs` that one
+    entry (maxima over every parameter) cost as much as the rest."""
+    args = [ca.MX.sym(outputs.name_in(i), outputs.sparsity_in(i)) for i in range(outputs.n_in())]
+    y = outputs.call(args, outputs.is_a("MXFunction"), False)[0]
+    return ca.Function(name, args, [y[: 2 * n]], outputs.name_in(), ["tau_ghat"])
+
+
 def _span(s: slice, n_x: int) -> tuple[int, int]:
     start, stop, stride = s.indices(n_x)
     if stride != 1:
@@ -217,15 +229,23 @@ def layout_of(closed_loop: object) -> Layout:
     return Layout(n=n, n_x=n_x, n_p=n_p, n_y=2 * n + 1, **spans)
 
 
+def _for_codegen(closed_loop: object, key: str) -> ca.Function:
+    """closed_loop.<key>, or its formulation for generated C where the closed loop has one
+    (`build.ClosedLoop.rhs_codegen`: same inputs, outputs and bits, faster C)."""
+    own = getattr(closed_loop, f"{key}_codegen", None)
+    return own if isinstance(own, ca.Function) else getattr(closed_loop, key)
+
+
 def closed_loop_functions(closed_loop: object, options: GenerateOptions) -> dict[str, ca.Function]:
     """The CasADi Functions to generate, keyed by the suffix of their C name."""
     p = options.prefix
     lay = layout_of(closed_loop)
     funcs = {
-        "rhs": renamed(closed_loop.rhs, f"{p}_rhs"),
-        "outputs": renamed(closed_loop.outputs, f"{p}_outputs"),
+        "rhs": renamed(_for_codegen(closed_loop, "rhs"), f"{p}_rhs"),
+        "outputs": renamed(_for_codegen(closed_loop, "outputs"), f"{p}_outputs"),
         "box": box_function(closed_loop, lay.n, f"{p}_box"),
     }
+    funcs["tau_ghat"] = tau_ghat_function(funcs["outputs"], lay.n, f"{p}_tau_ghat")
     controller = getattr(closed_loop, "controller", None)
     if controller is not None:
         period = options.sample_period
@@ -272,7 +292,8 @@ def function_spec(f: ca.Function) -> FunctionSpec:
 # --- C text ----------------------------------------------------------------------------------
 
 _ZEROS_DECL = re.compile(r"static const casadi_real casadi_zeros\[\d+\] = \s*\{0\.\};\n\n?")
-_ZEROS_USE = re.compile(r"(arg\[\d+\]) \? \1 : casadi_zeros")
+# (also `arg[i] ? arg[i]+offset : casadi_zeros`, a mapaccum stepping through its inputs)
+_ZEROS_USE = re.compile(r"(arg\[\d+\]) \? (\1(?:\+\d+)?) : casadi_zeros")
 _WORKER_SIG = re.compile(
     r"(static int casadi_f\d+\(const casadi_real\*\* arg, casadi_real\*\* res, casadi_int\* iw, "
     r"casadi_real\* w, int mem\) \{\n)"
@@ -283,7 +304,7 @@ _RELEASE_SIG = re.compile(r"(CASADI_SYMBOL_EXPORT void \w+_release\(int mem\) \{
 def strip_zeros_table(text: str) -> str:
     """Drop CasADi's NULL-input fallback table `casadi_zeros` (and its uses); callers then
     must pass every input. Left alone if the table is used in any other way."""
-    stripped = _ZEROS_USE.sub(r"\1", text)
+    stripped = _ZEROS_USE.sub(r"\2", text)
     stripped = _ZEROS_DECL.sub("", stripped)
     stripped = stripped.replace("#define casadi_zeros CASADI_PREFIX(zeros)\n", "")
     return text if "casadi_zeros" in stripped else stripped
@@ -361,11 +382,12 @@ def driver_source(prefix: str, specs: Mapping[str, FunctionSpec], lay: Layout) -
     """C of the fixed-step driver `<prefix>_drive`; its comment block documents the call.
     `lay.box_reads` is the span of x that `<prefix>_box` depends on."""
     rhs, out, box = specs["rhs"], specs["outputs"], specs["box"]
+    rec = specs.get("tau_ghat", out)  # what a record calls: [tau; ghat] (or all of outputs)
     lo, hi = lay.box_reads
-    sz_arg = max(rhs.sz_arg, out.sz_arg, box.sz_arg)
-    sz_res = max(rhs.sz_res, out.sz_res, box.sz_res)
-    sz_iw = max(rhs.sz_iw, out.sz_iw, box.sz_iw, 1)
-    sz_w = max(rhs.sz_w, out.sz_w, box.sz_w, 1)
+    sz_arg = max(rhs.sz_arg, out.sz_arg, box.sz_arg, rec.sz_arg)
+    sz_res = max(rhs.sz_res, out.sz_res, box.sz_res, rec.sz_res)
+    sz_iw = max(rhs.sz_iw, out.sz_iw, box.sz_iw, rec.sz_iw, 1)
+    sz_w = max(rhs.sz_w, out.sz_w, box.sz_w, rec.sz_w, 1)
     n, nx, ny, width = lay.n, lay.n_x, lay.n_y, lay.record_width
     # work = [acc (nx) | xs (nx) | k (nx) | zero noise (2n) | y (ny) | CasADi's work (sz_w)]
     n_work = 3 * nx + 2 * n + ny + sz_w
@@ -401,7 +423,7 @@ static int {P}_record(const casadi_real* x, casadi_real t, const casadi_real* nz
   casadi_real* res[{sz_res}];
   casadi_int i;
   arg[0] = x; arg[1] = &t; arg[2] = nz; arg[3] = p; res[0] = y;
-  if ({P}_outputs(arg, res, iw, w, 0)) return 1;
+  if ({rec.name}(arg, res, iw, w, 0)) return 1;
 {copies}
   return 0;
 }}
@@ -508,7 +530,8 @@ def generate_functions(
     functions: Mapping[str, ca.Function], lay: Layout, options: GenerateOptions
 ) -> GeneratedModel:
     """Generate C for already-named Functions (keys: "rhs", "outputs", "box", optional
-    "control", "controller_step") plus the driver."""
+    "tau_ghat" (the driver's records then call it instead of outputs), "control",
+    "controller_step") plus the driver."""
     lay = replace(lay, box_reads=dependency_span(functions["box"], lay.n_x))
     body = casadi_source(functions, options)
     sizes = work_sizes(body)

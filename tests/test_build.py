@@ -634,3 +634,25 @@ def test_other_joint_counts_match_the_numpy_loop(n, base):
     )
     traj = simulate(cl, x, 0.02, 1e-3, progress=False)
     assert traj.q.shape == (21, n) and np.all(np.isfinite(traj.x_final))
+
+
+@pytest.mark.parametrize("base", ["grid", "per-joint"])
+def test_codegen_formulation_equals_the_vm_one_bit_for_bit(paper_dynamics, base):
+    """rhs_codegen / outputs_codegen (fused rule sums, for generated C) give the same bits as
+    rhs / outputs, inside and outside the dead zone, with theta past its box and noise."""
+    cl = build_closed_loop(paper_config(rule_base=base), paper_dynamics)
+    rng = np.random.default_rng(3)
+    m = 40
+    x = np.zeros((cl.n_x, m))
+    x[:8] = rng.standard_normal((8, m)) * np.repeat([0.0, 0.01, 0.3, 1.0], m // 4)
+    x[cl.theta] = rng.uniform(-2.0, 2.0, (cl.n_p, m))
+    x[cl.vartheta] = rng.uniform(0.0, 40.0, (2, m))
+    t = rng.uniform(0.0, 5.0, (1, m))
+    noise = 1e-3 * rng.standard_normal((4, m))
+    p = rng.uniform(-1.0, 1.0, (cl.n_p, m))
+    args = (x, t, noise, p)
+    for vm, c in ((cl.rhs, cl.rhs_codegen), (cl.outputs, cl.outputs_codegen)):
+        a, b = np.asarray(vm.map(m)(*args)), np.asarray(c.map(m)(*args))
+        assert np.array_equal(a.view(np.uint64), b.view(np.uint64))
+    xdot = np.asarray(cl.rhs.map(m)(*args))[cl.theta]
+    assert np.all(xdot[:, :8] == 0) and np.any(xdot != 0)  # both sides of the dead zone
