@@ -452,8 +452,10 @@ CASADI_SYMBOL_EXPORT casadi_int {P}_drive(casadi_real* x, casadi_real t0, casadi
   for (i = 0; i < {2 * n}; ++i) zero_noise[i] = 0;
   if (steps_per_noise < 1) steps_per_noise = 1;
   if (output_every < 1) output_every = 1;
-  arg[1] = &ts; arg[3] = p;
   for (step = k0; step < k0 + n_steps; ++step) {{
+    /* Every step: a generated function may use arg[] beyond its own inputs as scratch
+       (the one-input box check does once it calls a subfunction). */
+    arg[1] = &ts; arg[3] = p;
     t = t0 + (casadi_real)step * h;
     arg[2] = {P}_noise_at(step, noise, n_noise, steps_per_noise, zero_noise);
     if (step % output_every == 0) {{

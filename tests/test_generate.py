@@ -245,6 +245,31 @@ def test_compiled_backends_equal_vm(paper_dynamics, rule_base, monkeypatch):
         assert tr.box_violation_max == pytest.approx(ref.box_violation_max, abs=1e-12)
 
 
+def test_driver_survives_functions_that_use_argument_scratch(paper_dynamics):
+    """CasADi may use arg[] beyond a function's own inputs as scratch; a box check that calls
+    a subfunction (here a mapaccum) writes arg[1], arg[2], where the driver keeps t and the
+    noise. The driver must still run the same loop as the VM (it crashed before the fix)."""
+    config = paper_config(rule_base="per-joint")
+    cl = build_closed_loop(config, paper_dynamics)
+    x = ca.MX.sym("x", cl.n_x)
+    acc = ca.MX.sym("acc")
+    step = ca.Function("step", [acc, ca.MX.sym("v")], [acc])
+    chained = step.mapaccum("chain", 3)(cl.box_violation(x), ca.MX.zeros(1, 3))[-1]
+    box = ca.Function("box_violation", [x], [chained], ["x"], ["box_violation"])
+    assert box.sz_arg() > box.n_in()  # it does use scratch arguments
+    scratchy = replace(cl, box_violation=box)
+    theta0 = np.concatenate([np.concatenate([np.full(cl.controller.rules, 5.0),
+                                             np.full(cl.controller.rules + 1, 0.05)])] * 2)
+    # off the reference, so that theta adapts and the driver runs the box check every step
+    q0 = np.asarray(config.reference.q0) + 0.3
+    x0 = initial_state(cl, theta0, q0=q0)
+    runs = {b: simulate(scratchy, x0, 0.02, 2.5e-4, backend=b, progress=False)
+            for b in ("vm", "driver")}
+    assert runs["vm"].box_violation_max >= 0 and not np.array_equal(
+        runs["vm"].theta_final, theta0)  # theta moved: the box check ran
+    assert_close(runs["driver"].x_final, runs["vm"].x_final, 1e-12)
+
+
 def test_integrator_backend_refuses_a_state_it_cannot_set_up():
     class Huge:
         n_x = backends.INTEGRATOR_MAX_STATES + 1
