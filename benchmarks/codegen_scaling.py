@@ -16,7 +16,6 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
@@ -24,30 +23,8 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import derive  # noqa: E402
 from rmfc_codegen import compile as cc  # noqa: E402
 from rmfc_codegen.build import build_closed_loop  # noqa: E402
-from rmfc_codegen.config import Labels, paper_config  # noqa: E402
+from rmfc_codegen.config import paper_config_for_joints  # noqa: E402
 from rmfc_codegen.generate import generate  # noqa: E402
-
-
-def n_joint_config(n: int, rule_base: str):
-    """The paper configuration stretched to n joints (per-joint values cycled)."""
-    base = paper_config()
-
-    def cyc(values):
-        return tuple(values[i % len(values)] for i in range(n))
-
-    ref, ad, dist = base.reference, base.adaptation, base.disturbance
-    return replace(
-        base, n=n, rule_base=rule_base, labels=(Labels(),) * (2 * n),
-        reference=replace(ref, **{k: cyc(getattr(ref, k)) for k in
-                                  ("l1", "l2", "amplitude", "frequency", "phase", "q0", "qd0")}),
-        adaptation=replace(ad, **{k: cyc(getattr(ad, k)) for k in
-                                  ("q_weight", "r_beta", "r_omega", "r_vartheta", "d0",
-                                   "beta_max", "omega_min", "omega_max", "vartheta0",
-                                   "vartheta_max")}),
-        disturbance=replace(dist, velocity_gain=tuple(cyc(dist.velocity_gain[i % 2])
-                                                      for i in range(n)),
-                            time_amplitude=cyc(dist.time_amplitude)),
-    )
 
 
 def main() -> dict:
@@ -60,7 +37,7 @@ def main() -> dict:
                 with tempfile.TemporaryDirectory() as tmp:
                     os.environ[cc.CACHE_ENV] = tmp
                     t0 = time.perf_counter()
-                    cl = build_closed_loop(n_joint_config(n, rule_base), plant)
+                    cl = build_closed_loop(paper_config_for_joints(n, rule_base), plant)
                     t1 = time.perf_counter()
                     model = generate(cl)
                     t2 = time.perf_counter()

@@ -276,3 +276,33 @@ def validate_config(config: RMFCConfig) -> RMFCConfig:
     if not (math.isfinite(noise.period) and noise.period > 0):
         raise ConfigError(f"noise.period = {noise.period!r}: must be > 0")
     return config
+
+
+def paper_config_for_joints(
+    n: int, rule_base: str = "grid", labels: Labels | None = None
+) -> RMFCConfig:
+    """The paper's configuration stretched to n joints, each per-joint value cycled over the
+    paper's two (joint 3 gets joint 1's, ...). For synthetic n-joint checks and benchmarks of
+    the code generation; a real arm gets its own values from `rmfc_codegen.arms`."""
+    base = paper_config()
+
+    def cyc(values: tuple) -> tuple:
+        return tuple(values[i % len(values)] for i in range(n))
+
+    ref, ad, dist = base.reference, base.adaptation, base.disturbance
+    per_joint_ref = ("l1", "l2", "amplitude", "frequency", "phase", "q0", "qd0")
+    per_joint_ad = ("q_weight", "r_beta", "r_omega", "r_vartheta", "d0", "beta_max",
+                    "omega_min", "omega_max", "vartheta0", "vartheta_max")
+    return replace(
+        base,
+        n=n,
+        rule_base=rule_base,
+        labels=(labels or Labels(),) * (2 * n),
+        reference=replace(ref, **{k: cyc(getattr(ref, k)) for k in per_joint_ref}),
+        adaptation=replace(ad, **{k: cyc(getattr(ad, k)) for k in per_joint_ad}),
+        disturbance=replace(
+            dist,
+            velocity_gain=tuple(cyc(dist.velocity_gain[i % 2]) for i in range(n)),
+            time_amplitude=cyc(dist.time_amplitude),
+        ),
+    )

@@ -19,14 +19,6 @@ REAL = dict(m=(0.60, 7.02), J=(4.50, 4.50), l=(1.66, 2.04))
 NOMINAL = dict(m=(0.48, 6.30), J=(4.80, 5.10), l=(1.60, 2.00))
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _cache_in_tmp(tmp_path_factory):
-    mp = pytest.MonkeyPatch()
-    mp.setenv("RMFC_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
-    yield
-    mp.undo()
-
-
 def closed_form(p, q, qd):
     m1, m2 = p["m"]
     J1, J2 = p["J"]

@@ -28,14 +28,6 @@ from derive import Arm, DHLink, PlanarLink
 EPS = np.finfo(float).eps
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _cache_in_tmp(tmp_path_factory):
-    mp = pytest.MonkeyPatch()
-    mp.setenv("RMFC_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
-    yield
-    mp.undo()
-
-
 # --- strategies -----------------------------------------------------------------------------
 def _f(lo, hi):
     return st.floats(lo, hi, allow_nan=False, allow_infinity=False)

@@ -17,7 +17,7 @@ import derive
 from rmfc_codegen import backends
 from rmfc_codegen import compile as cc
 from rmfc_codegen.build import build_closed_loop, initial_state
-from rmfc_codegen.config import Labels, paper_config
+from rmfc_codegen.config import Labels, paper_config, paper_config_for_joints
 from rmfc_codegen.generate import GenerateOptions, generate
 from rmfc_codegen.simulate import simulate
 
@@ -32,33 +32,6 @@ def _cache(tmp_path, monkeypatch):
 @pytest.fixture(scope="module")
 def paper_dynamics():
     return derive.derive_dynamics(derive.paper_arm())
-
-
-def n_joint_config(n: int, rule_base: str = "grid", labels: Labels | None = None):
-    """The paper configuration stretched to n joints (per-joint values cycled)."""
-    base = paper_config()
-
-    def cyc(values):
-        return tuple(values[i % len(values)] for i in range(n))
-
-    ref, ad, dist = base.reference, base.adaptation, base.disturbance
-    return replace(
-        base,
-        n=n,
-        rule_base=rule_base,
-        labels=(labels or Labels(),) * (2 * n),
-        reference=replace(ref, **{k: cyc(getattr(ref, k)) for k in
-                                  ("l1", "l2", "amplitude", "frequency", "phase", "q0", "qd0")}),
-        adaptation=replace(ad, **{k: cyc(getattr(ad, k)) for k in
-                                  ("q_weight", "r_beta", "r_omega", "r_vartheta", "d0",
-                                   "beta_max", "omega_min", "omega_max", "vartheta0",
-                                   "vartheta_max")}),
-        disturbance=replace(
-            dist,
-            velocity_gain=tuple(cyc(dist.velocity_gain[i % 2]) for i in range(n)),
-            time_amplitude=cyc(dist.time_amplitude),
-        ),
-    )
 
 
 def toy_plant(q, qd, tau, t):
@@ -160,7 +133,7 @@ def test_c99_warning_free(paper_dynamics, tmp_path, rule_base):
      (3, "per-joint", 2), (3, "grid", 1)],
 )
 def test_compiled_equals_vm(paper_dynamics, n, rule_base, evaluations):
-    config = n_joint_config(n, rule_base)
+    config = paper_config_for_joints(n, rule_base)
     plant = paper_dynamics if n == 2 else toy_plant
     cl = build_closed_loop(config, plant)
     cm = cc.load(generate(cl))
