@@ -11,8 +11,9 @@ ratio. Each is the best of `--repeats` runs over `--steps` steps:
 - CasADi VM: the step folded over the steps with `mapaccum` in one call, so that neither
   Python nor the numpy -> DM conversion of the 2.5k-entry state is counted.
 Target: n = 2 full grid, under 20 us per step in double (C native). Also printed: the
-work array of the exported C against CasADi's VM figure for sampled_step, and sizeof the
-controller state on a 32-bit target.
+work array of the exported C against CasADi's VM figure for sampled_step, sizeof the
+controller state on a 32-bit target, and (where arm-none-eabi-gcc is installed) the
+Cortex-M4 object's text / data / bss from arm-none-eabi-size.
 """
 
 from __future__ import annotations
@@ -98,6 +99,26 @@ def native_us(
         return best
 
 
+CORTEX_M4 = ("-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16", "-O2")
+
+
+def cortex_m4_sizes(files: dict[str, str]) -> tuple[int, int, int] | None:
+    """(text, data, bss) bytes of NAME.c built for a Cortex-M4, or None without the
+    toolchain."""
+    gcc, size = shutil.which("arm-none-eabi-gcc"), shutil.which("arm-none-eabi-size")
+    if not (gcc and size):
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, text in files.items():
+            (Path(tmp) / name).write_text(text)
+        obj = Path(tmp) / "step.o"
+        subprocess.run([gcc, "-std=c99", *CORTEX_M4, "-c", f"{PREFIX}.c", "-o", str(obj)],
+                       cwd=tmp, check=True)
+        out = subprocess.run([size, str(obj)], capture_output=True, text=True, check=True)
+    text, data, bss = (int(v) for v in out.stdout.splitlines()[1].split()[:3])
+    return text, data, bss
+
+
 def cffi_us(files: dict[str, str], steps: int, repeats: int) -> float:
     """Best per-step time (us) of NAME_step called from Python through cffi."""
     ctl = HostController(files, PREFIX)
@@ -163,14 +184,17 @@ def main(argv: list[str] | None = None) -> int:
         via = cffi_us(files, min(args.steps, 5000), args.repeats)
         print(f"| {precision} | {nat:.2f} | {fast:.2f} | {via:.2f} | {vm:.2f} | {vm / nat:.1f} |")
         data = export.package_data(arm, export.PAPER_ARM_NAME, opts)
+        m4 = cortex_m4_sizes(files)
+        m4_cols = " | ".join(str(v) for v in m4) if m4 else "- | - | -"
         sizes.append(
-            f"| {precision} | {data.sz_w} | {int(step.sz_w())} | {export.state_bytes(data)} |"
+            f"| {precision} | {data.sz_w} | {int(step.sz_w())} | {export.state_bytes(data)} "
+            f"| {m4_cols} |"
         )
     print(
         "\n| precision | C work (reals) | CasADi VM work of sampled_step (reals) |"
-        " NAME_state (bytes, 32-bit) |"
+        " NAME_state (bytes, 32-bit) | Cortex-M4 text | data | bss |"
     )
-    print("|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     print("\n".join(sizes))
     return 0
 
