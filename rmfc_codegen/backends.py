@@ -7,9 +7,12 @@ records = (7n x steps/output_every) columns [q; qd; qM; qdM; vartheta; tau; ghat
 start of each output interval.
 
 - "integrator": CasADi's fixed-step RK4 integrator (`casadi.integrator(..., "rk", ...)`)
-  over `casadi.external` of the compiled `<p>_rhs`, one step per integrator call, folded over
-  an output interval and `mapaccum`-ed over a chunk of intervals, so that Python only loops
-  over chunks. The step's start time and held noise enter as integrator parameters.
+  whose DAE is `casadi.external` of the compiled `<p>_rhs_dae` (the rhs in CasADi's DAE
+  signature: no MX wrapper, so no copy of x and theta0 per stage), one step per integrator
+  call, inlined into a fold over an output interval (x and the running box maximum as two
+  accumulators) and `mapaccum`-ed over a chunk of intervals, so that Python only loops over
+  chunks. The step's start time and held noise enter as the integrator's control u, theta0
+  as its parameter p.
 - "driver": the generated C loop `<p>_drive`, one cffi call per chunk, no Python per step.
 
 Both agree with the "vm" backend bit for bit (same operations in the same order). The
@@ -123,26 +126,17 @@ def run_driver(cl: object, plan: object, progress: bool) -> tuple[np.ndarray, np
 
 
 def _integrator_step(cm: CompiledModel, step: float) -> ca.Function:
-    """One RK4 step of CasADi's 'rk' integrator over the compiled rhs, as an MX Function
-    (x0, p = [t_k; noise; theta0]) -> xf.
+    """One RK4 step of CasADi's 'rk' integrator over the compiled `<p>_rhs_dae`, as an MX
+    Function (x0, p = theta0, u = [t_k; noise]) -> xf.
 
     Built once per library and step (its set-up costs ~n_x^3, see the module docstring), so
     the chunk Functions of every size share it."""
     key = ("step", step)
     cache = _CHUNKS.setdefault(cm, {})
     if key not in cache:
-        lay = cm.model.layout
-        n_x, n, n_p = lay.n_x, lay.n, lay.n_p
-        rhs = ca.external(f"{cm.model.prefix}_rhs", str(cm.library))
-        # The external is (x, t, noise, p) -> xdot; an integrator wants a DAE, so wrap it in
-        # an MX dict with the step's start time and held noise as parameters.
-        x = ca.MX.sym("x", n_x)
-        tau = ca.MX.sym("t")  # time since the start of the step
-        par = ca.MX.sym("par", 1 + 2 * n + n_p)  # [t_k; noise; theta0]
-        ode = rhs(x, par[0] + tau, par[1 : 1 + 2 * n], par[1 + 2 * n :])
+        dae = ca.external(f"{cm.model.prefix}_rhs_dae", str(cm.library))
         cache[key] = ca.integrator(
-            "rk4", "rk", {"x": x, "t": tau, "p": par, "ode": ode}, 0.0, step,
-            {"number_of_finite_elements": 1, "simplify": True},
+            "rk4", "rk", dae, 0.0, step, {"number_of_finite_elements": 1, "simplify": True}
         )
     return cache[key]
 
@@ -150,42 +144,43 @@ def _integrator_step(cm: CompiledModel, step: float) -> ca.Function:
 def _integrator_chunk(
     cm: CompiledModel, n_x: int, n: int, n_p: int, step: float, every: int, samples: int
 ) -> ca.Function:
-    """(xa, t_row, noise_cols, p) -> (xa_end, records) over `samples` output intervals of
-    `every` steps; xa = [x; running max of box_violation]. Each step is one call of a
-    CasADi 'rk' integrator (one RK4 finite element) over the compiled rhs."""
+    """(x, box_max, t_row, noise_cols, p) -> (x_end, box_max_end, records) over `samples`
+    output intervals of `every` steps. Each step is one call of a CasADi 'rk' integrator
+    (one RK4 finite element) over the compiled rhs; x and the running max of the box
+    violation are two accumulators of a fold, so neither is copied into a joint vector."""
     p = cm.model.prefix
     lib = str(cm.library)
     outputs = ca.external(f"{p}_outputs", lib)
     box = ca.external(f"{p}_box", lib)
     step_fn = _integrator_step(cm, step)
-    xa = ca.MX.sym("xa", n_x + 1)
+    x = ca.MX.sym("x", n_x)
+    bmax = ca.MX.sym("box_max")
     t = ca.MX.sym("t_k")
     nz = ca.MX.sym("noise", 2 * n)
     th0 = ca.MX.sym("theta0", n_p)
-    x_next = step_fn(x0=xa[:n_x], p=ca.vertcat(t, nz, th0))["xf"]
-    acc = ca.Function(
-        "rk4_acc", [xa, t, nz, th0], [ca.vertcat(x_next, ca.fmax(xa[n_x], box(x_next)))]
-    )
-    inner = acc.fold(every) if every > 1 else acc
+    # inlined: a call would copy x and theta0 into the step's own work vector
+    x_next = step_fn.call({"x0": x, "p": th0, "u": ca.vertcat(t, nz)}, True, False)["xf"]
+    acc = ca.Function("rk4_acc", [x, bmax, t, nz, th0], [x_next, ca.fmax(bmax, box(x_next))])
+    inner = acc.mapaccum("steps", every, [0, 1], [0, 1]) if every > 1 else acc
     t_row = ca.MX.sym("t_row", 1, every)
     nz_cols = ca.MX.sym("noise_cols", 2 * n, every)
-    x0 = xa[:n_x]
-    y = outputs(x0, t_row[0], nz_cols[:, 0], th0)
+    y = outputs(x, t_row[0], nz_cols[:, 0], th0)
     # record columns [q; qd; qM; qdM; vartheta; tau; ghat] (the layout's slices)
     lay = cm.model.layout
     rec = ca.vertcat(
-        *[x0[a:b] for a, b in (lay.q, lay.qd, lay.qM, lay.qdM, lay.vartheta)], y[: 2 * n]
+        *[x[a:b] for a, b in (lay.q, lay.qd, lay.qM, lay.qdM, lay.vartheta)], y[: 2 * n]
     )
+    xs, bs = inner(x, bmax, t_row, nz_cols, th0)
     interval = ca.Function(
-        "interval", [xa, t_row, nz_cols, th0], [inner(xa, t_row, nz_cols, th0), rec]
+        "interval", [x, bmax, t_row, nz_cols, th0], [xs[:, -1], bs[:, -1], rec]
     )
-    many = interval.mapaccum("intervals", samples)
+    many = interval.mapaccum("intervals", samples, [0, 1], [0, 1])
     t_all = ca.MX.sym("t_all", 1, every * samples)
     nz_all = ca.MX.sym("noise_all", 2 * n, every * samples)
-    xa_all, rec_all = many(xa, t_all, nz_all, th0)
+    x_all, b_all, rec_all = many(x, bmax, t_all, nz_all, th0)
     return ca.Function(
-        "chunk", [xa, t_all, nz_all, th0], [xa_all[:, -1], rec_all],
-        ["xa", "t", "noise", "p"], ["xa_end", "records"],
+        "chunk", [x, bmax, t_all, nz_all, th0], [x_all[:, -1], b_all[:, -1], rec_all],
+        ["x", "box_max", "t", "noise", "p"], ["x_end", "box_max_end", "records"],
     )
 
 
@@ -209,7 +204,7 @@ def run_integrator(
     per_chunk = max(1, INTEGRATOR_CHUNK_STEPS // every)
     cache = _CHUNKS.setdefault(cm, {})
     (bv0,) = cm.call("box", plan.x0)
-    xa = np.concatenate([plan.x0, bv0[:1]])
+    x, bmax = np.asarray(plan.x0, dtype=float), float(bv0[0])
     records = []
     done = 0
     with tqdm(total=plan.steps, unit="step", disable=not progress, delay=2.0,
@@ -222,9 +217,9 @@ def run_integrator(
             k = np.arange(done * every, (done + count) * every)
             t_row = (plan.t0 + k * plan.step)[None, :]
             nz = plan.noise[k // plan.steps_per_noise].T
-            xa_end, rec = cache[key](xa, t_row, nz, plan.theta0)
-            xa = np.asarray(xa_end).ravel()
+            x_end, b_end, rec = cache[key](x, bmax, t_row, nz, plan.theta0)
+            x, bmax = np.asarray(x_end).ravel(), float(b_end)
             records.append(np.asarray(rec))
             done += count
             bar.update(count * every)
-    return np.hstack(records), xa[:-1], float(xa[-1])
+    return np.hstack(records), x, bmax

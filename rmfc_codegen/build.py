@@ -126,9 +126,18 @@ def dead_zone(s: ca.MX, d0: float) -> ca.MX:
     return ca.if_else(s**2 > d0**2, 1, 0)
 
 
+def dead_zone_gates(terms: ControllerTerms, ad: Adaptation, n: int) -> list[ca.MX]:
+    """`dead_zone` of each joint's s_i (eqs. 24, 26): the factor of both adaptation
+    derivatives of joint i, so where it is 0 joint i's theta and vartheta stand still."""
+    return [dead_zone(terms.s[i], ad.d0[i]) for i in range(n)]
+
+
 def box_distance(value: ca.MX, lower: float, upper: float) -> ca.MX:
-    """Largest distance of any component of value outside [lower, upper] (0 inside)."""
-    return ca.mmax(ca.fmax(0, ca.fmax(value - upper, lower - value)))
+    """Largest distance of any component of value outside [lower, upper] (0 inside).
+
+    As max(0, max(value) - upper, lower - min(value)): rounding is monotone, so this is
+    exactly the largest component-wise distance, for two reductions and no vector pass."""
+    return ca.fmax(0, ca.fmax(ca.mmax(value) - upper, lower - ca.mmin(value)))
 
 
 def disturbance(qd: ca.MX, t: ca.MX, dist: Disturbance, n: int) -> ca.MX:
@@ -357,6 +366,7 @@ def adaptation_law(
     from (its slices terms.beta, terms.omega)."""
     lay = _Layout(n, rules)
     kernels = _GatedRules(rules, ad.eps_theta)
+    gates = dead_zone_gates(terms, ad, n)
     theta_dot, vartheta_dot = [], []
     for i in range(n):
         s_i, tau_i, mu = terms.s[i], tau[i], terms.mu[i]
@@ -365,7 +375,7 @@ def adaptation_law(
         # Scalar gains first (dead zone and R_i^-1 folded in), then the vector passes of
         # beta and omega's rule entries behind the gate's switch; omega's last entry (the
         # always-firing rule, m = 1, times 1 exact) and vartheta as scalars.
-        gate = dead_zone(s_i, ad.d0[i])
+        gate = gates[i]
         a_beta, b_beta = gate * s_i / ad.r_beta[i], gate * ad.sigma1 / ad.r_beta[i]
         a_omega = gate * tau_i * s_i / ad.r_omega[i]
         b_omega = gate * ad.sigma1 / ad.r_omega[i]
@@ -523,6 +533,15 @@ class ClosedLoop:
     # same inputs, outputs and bits; rmfc_codegen.generate uses them where present.
     rhs_codegen: ca.Function | None = None
     outputs_codegen: ca.Function | None = None
+    # gates(x, t, noise, p) -> the dead zone's switch of each joint (`dead_zone_gates`), and
+    # per gate the (start, stop) of x whose derivative is exactly 0 when it is 0 (joint i's
+    # theta): the generated driver skips RK4's passes over a span its gate keeps still.
+    gates: ca.Function | None = None
+    gated: tuple[tuple[int, int], ...] = ()
+    # rhs_still(x, t, noise, p) -> the entries of xdot outside the gated spans, in order:
+    # all the driver needs while every gate is 0 (the spans' derivatives are 0 then), for
+    # none of the adaptation's vector passes.
+    rhs_still: ca.Function | None = None
 
 
 def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
@@ -540,8 +559,10 @@ def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
     sl = _state_slices(n, n_theta)
     n_x = sl["vartheta"].stop
     # Twice: for CasADi's VM (separate sums) and for generated C (fused sums), same bits.
-    fns = [_loop_functions(config, controller, accel, sl, fused) for fused in (False, True)]
-    (rhs, outputs, bv_fn), (rhs_c, outputs_c, _) = fns
+    start = sl["theta"].start
+    gated = tuple((start + i * n_theta, start + (i + 1) * n_theta) for i in range(n))
+    fns = [_loop_functions(config, controller, accel, sl, fused, gated) for fused in (False, True)]
+    (rhs, outputs, bv_fn, _, _), (rhs_c, outputs_c, _, gates, still) = fns
     return ClosedLoop(
         controller=controller,
         config=config,
@@ -553,13 +574,22 @@ def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
         **sl,
         rhs_codegen=rhs_c,
         outputs_codegen=outputs_c,
+        gates=gates,
+        gated=gated,
+        rhs_still=still,
     )
 
 
 def _loop_functions(
-    config: RMFCConfig, controller: Controller, accel: PlantFn, sl: dict[str, slice], fused: bool
-) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """(rhs, outputs, box_violation) of the closed loop, the rule sums fused or not."""
+    config: RMFCConfig,
+    controller: Controller,
+    accel: PlantFn,
+    sl: dict[str, slice],
+    fused: bool,
+    gated: tuple[tuple[int, int], ...],
+) -> tuple[ca.Function, ca.Function, ca.Function, ca.Function, ca.Function]:
+    """(rhs, outputs, box_violation, gates, rhs_still) of the closed loop, the rule sums
+    fused or not; rhs_still keeps the entries of xdot outside the `gated` spans."""
     n, rules, n_theta = config.n, controller.rules, controller.n_theta
     x = ca.MX.sym("x", sl["vartheta"].stop)
     t = ca.MX.sym("t")
@@ -594,7 +624,18 @@ def _loop_functions(
         "outputs", [x, t, noise, theta0], [ca.vertcat(terms.tau, terms.ghat, bv)], names_in, ["y"]
     )
     bv_fn = ca.Function("box_violation", [x], [bv], ["x"], ["box_violation"])
-    return rhs, outputs, bv_fn
+    gate = ca.vertcat(*dead_zone_gates(terms, config.adaptation, n))
+    gates = ca.Function("gates", [x, t, noise, theta0], [gate], names_in, ["gate"])
+    # From the pieces, not by indexing xdot: a selection from the whole vertcat would keep
+    # every node of theta_dot (CasADi does not prune through a concatenation).
+    th = sl["theta"]
+    if gated[0][0] != th.start or gated[-1][1] != th.stop:
+        raise ValueError(f"gated spans {gated} must tile theta {th}")
+    still = ca.Function(
+        "rhs_still", [x, t, noise, theta0], [ca.vertcat(qd, qdd, qdm, qddm, vartheta_dot)],
+        names_in, ["xdot_rest"],
+    )
+    return rhs, outputs, bv_fn, gates, still
 
 
 def _state_slices(n: int, n_theta: int) -> dict[str, slice]:

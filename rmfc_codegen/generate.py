@@ -13,10 +13,16 @@ What is generated (every name carries the prefix, default "rmfc"):
   `int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)`.
 - `<p>_tau_ghat(x, t, noise, p) -> [tau; ghat]`: outputs without the box violation, what
   the driver's records call.
+- `<p>_rhs_dae(t, x, z, p, u) -> (ode, alg, quad, zero)`: rhs in the signature of a CasADi
+  integrator's DAE (`dae_function`), for the "integrator" backend.
+- with the closed loop's dead-zone gates (`build.ClosedLoop.gates`): `<p>_gates(x, t, noise,
+  p) -> gate per joint` and `<p>_rhs_still(x, t, noise, p) -> xdot outside the gated spans`,
+  which the driver calls instead of rhs while every gate is 0.
 - `<p>_drive(...)`: classical RK4 over many steps in C (no Python per step), noise held per
   noise period, decimated records [q, qd, qM, qdM, vartheta, tau, ghat] and the largest box
   violation over every step (`driver_source` documents the arguments). Its arithmetic is the
-  VM backend's, operation for operation (simulate.rk4_step), so the two agree bit for bit.
+  VM backend's, operation for operation (simulate.rk4_step), so the two agree bit for bit;
+  with gates it leaves out only additions of exact zeros (spans a dead zone holds still).
 
 The rule layer stays vectorised loops (the build stage forms it as MX Kronecker products), so
 the source size does not grow with N (`shared/codegen-facts.md`). The text is a pure function
@@ -93,6 +99,9 @@ class Layout:
     qdM: tuple[int, int]  # noqa: N815 - paper name
     vartheta: tuple[int, int]
     box_reads: tuple[int, int] = (0, 0)  # span of x the box function depends on (set by generate)
+    # per gate of `<p>_gates`, the (start, stop) of x whose derivative is exactly 0 when the
+    # gate is 0 (build.ClosedLoop.gated); () without a gates function
+    gated: tuple[tuple[int, int], ...] = ()
 
     @property
     def record_width(self) -> int:
@@ -189,6 +198,24 @@ def controller_step_function(controller: object, sample_period: float, name: str
     )
 
 
+def dae_function(rhs: ca.Function, lay: Layout, name: str) -> ca.Function:
+    """The closed loop as a CasADi integrator's DAE Function over one step from t_k = u[0]:
+    (t, x, z, p, u) -> (ode, alg, quad, zero) (`casadi.dyn_in()`, `dyn_out()`; z, alg,
+    quad, zero empty), ode = rhs(x, u[0] + t, u[1:], p): the held noise u[1:] is the
+    integrator's piecewise-constant control, theta0 its parameter. An external of it is the
+    integrator's DAE as it stands (no MX wrapper copying x and p on every call); in the C
+    the slices of u are pointer offsets, and rhs is called, not inlined (one body)."""
+    t = ca.MX.sym("t")
+    x = ca.MX.sym("x", lay.n_x)
+    z = ca.MX.sym("z", 0, 1)
+    par = ca.MX.sym("p", lay.n_p)
+    u = ca.MX.sym("u", 1 + 2 * lay.n)
+    ode = rhs(x, u[0] + t, u[1:], par)
+    empty = ca.MX(0, 1)
+    return ca.Function(name, [t, x, z, par, u], [ode, empty, empty, empty],
+                       ca.dyn_in(), ca.dyn_out())
+
+
 def tau_ghat_function(outputs: ca.Function, n: int, name: str) -> ca.Function:
     """`tau_ghat(x, t, noise, p)`: the first 2n entries [tau; ghat] of `outputs`, its MX graph
     inlined so that CasADi keeps only the nodes they need. The driver's records need no box
@@ -226,7 +253,33 @@ def layout_of(closed_loop: object) -> Layout:
     for k, (start, stop) in spans.items():
         if stop - start != n:
             raise GenerateError(f"slice {k} has {stop - start} entries, needs n = {n}")
-    return Layout(n=n, n_x=n_x, n_p=n_p, n_y=2 * n + 1, **spans)
+    return Layout(n=n, n_x=n_x, n_p=n_p, n_y=2 * n + 1, gated=gated_spans(closed_loop, n_x),
+                  **spans)
+
+
+def gated_spans(closed_loop: object, n_x: int) -> tuple[tuple[int, int], ...]:
+    """The closed loop's `gated` spans, checked against its `gates` Function: one disjoint,
+    ordered span of x per gate; () if it has no gates function."""
+    gates = getattr(closed_loop, "gates", None)
+    if not isinstance(gates, ca.Function):
+        return ()
+    spans = tuple((int(a), int(b)) for a, b in getattr(closed_loop, "gated", ()))
+    rhs = closed_loop.rhs
+    if gates.n_in() != 4 or any(gates.nnz_in(i) != rhs.nnz_in(i) for i in range(4)):
+        raise GenerateError(f"gates must take the inputs of rhs (x, t, noise, p); has {gates}")
+    if gates.n_out() != 1 or gates.nnz_out(0) != len(spans) or not spans:
+        raise GenerateError(f"gates must give one entry per gated span ({len(spans)}); has {gates}")
+    last = 0
+    for a, b in spans:
+        if not last <= a < b <= n_x:
+            raise GenerateError(f"gated spans must be ordered, disjoint and within x: {spans}")
+        last = b
+    still = getattr(closed_loop, "rhs_still", None)
+    n_rest = n_x - sum(b - a for a, b in spans)
+    if not isinstance(still, ca.Function) or still.n_out() != 1 or still.nnz_out(0) != n_rest:
+        raise GenerateError(f"a closed loop with gates needs rhs_still -> xdot outside the "
+                            f"gated spans ({n_rest} entries); has {still}")
+    return spans
 
 
 def _for_codegen(closed_loop: object, key: str) -> ca.Function:
@@ -246,6 +299,10 @@ def closed_loop_functions(closed_loop: object, options: GenerateOptions) -> dict
         "box": box_function(closed_loop, lay.n, f"{p}_box"),
     }
     funcs["tau_ghat"] = tau_ghat_function(funcs["outputs"], lay.n, f"{p}_tau_ghat")
+    funcs["rhs_dae"] = dae_function(funcs["rhs"], lay, f"{p}_rhs_dae")
+    if lay.gated:
+        funcs["gates"] = renamed(closed_loop.gates, f"{p}_gates")
+        funcs["rhs_still"] = renamed(closed_loop.rhs_still, f"{p}_rhs_still")
     controller = getattr(closed_loop, "controller", None)
     if controller is not None:
         period = options.sample_period
@@ -378,19 +435,121 @@ def casadi_source(functions: Mapping[str, ca.Function], options: GenerateOptions
     return silence_unused(static_helpers(inline_minmax(text)))
 
 
+def _complement(spans: tuple[tuple[int, int], ...], n_x: int) -> list[tuple[int, int]]:
+    """The ranges of [0, n_x) outside the given ordered, disjoint spans."""
+    out, last = [], 0
+    for a, b in spans:
+        if a > last:
+            out.append((last, a))
+        last = b
+    if last < n_x:
+        out.append((last, n_x))
+    return out
+
+
+def _loops(ranges: list[tuple[int, int]], body: str, indent: str = "    ") -> str:
+    return "\n".join(f"{indent}for (i = {a}; i < {b}; ++i) {body}" for a, b in ranges)
+
+
+def _gated_stage(lay: Layout, stage: int, xs_step: str) -> str:
+    """C after RK4 stage `stage` (1-3) of the gated driver. The rest of x: acc and xs from k
+    everywhere, as in the plain loop. A gated span only where its gate was 1 in that stage
+    (k there is written and meaningful; where the gate is 0 the increment is exactly 0 and
+    k may be unwritten): acc accumulates only live terms (acc = 2 k when none was live is
+    0 + 2 k exactly), and xs must equal x there: copied once, then kept (sync)."""
+    kk = "acc" if stage == 1 else "k"
+    rest = _complement(lay.gated, lay.n_x)
+    if stage == 1:
+        lines = [_loops(rest, f"xs[i] = x[i] + {xs_step} * acc[i];")]
+    else:
+        lines = [_loops(rest, f"{{ acc[i] += 2 * k[i]; xs[i] = x[i] + {xs_step} * k[i]; }}")]
+    g = len(lay.gated)
+    for j, (a, b) in enumerate(lay.gated):
+        if stage == 1:
+            acc_update = f"      live[{j}] = 1;\n"
+        else:
+            acc_update = (
+                f"      if (live[{j}]) for (i = {a}; i < {b}; ++i) acc[i] += 2 * k[i];\n"
+                f"      else for (i = {a}; i < {b}; ++i) acc[i] = 2 * k[i];\n"
+                f"      live[{j}] = 1;\n"
+            )
+        lines.append(
+            f"    if (g[{(stage - 1) * g + j}] != 0) {{\n"
+            + acc_update
+            + f"      for (i = {a}; i < {b}; ++i) xs[i] = x[i] + {xs_step} * {kk}[i];\n"
+            f"      sync[{j}] = 0;\n"
+            f"    }} else {{\n"
+            + (f"      live[{j}] = 0;\n" if stage == 1 else "")
+            + f"      if (!sync[{j}]) for (i = {a}; i < {b}; ++i) xs[i] = x[i];\n"
+            f"      sync[{j}] = 1;\n"
+            f"    }}"
+        )
+    return "\n".join(lines)
+
+
+def _gated_final(lay: Layout) -> str:
+    """C of RK4's last update in the gated driver: x += h/6 (acc + k4) on the rest; on a
+    span, only the live terms (acc alone where k4's gate is 0, k4 alone where nothing
+    before was live: the same values as with the zeros added)."""
+    g = len(lay.gated)
+    lines = [_loops(_complement(lay.gated, lay.n_x), "x[i] += sixth * (acc[i] + k[i]);")]
+    for j, (a, b) in enumerate(lay.gated):
+        lines.append(
+            f"    if (g[{3 * g + j}] != 0) {{\n"
+            f"      if (live[{j}]) for (i = {a}; i < {b}; ++i) x[i] += sixth * (acc[i] + k[i]);\n"
+            f"      else for (i = {a}; i < {b}; ++i) x[i] += sixth * k[i];\n"
+            f"      sync[{j}] = 0; moved = 1;\n"
+            f"    }} else if (live[{j}]) {{\n"
+            f"      for (i = {a}; i < {b}; ++i) x[i] += sixth * acc[i];\n"
+            f"      sync[{j}] = 0; moved = 1;\n"
+            f"    }}"
+        )
+    return "\n".join(lines)
+
+
+def _gated_call(lay: Layout, stage: int, target: str, rhs: str, gates: str, still: str) -> str:
+    """C of one stage's evaluation in the gated driver: the gates first; the full rhs into
+    `target` if any is 1, else rhs_still into the rest of `target` only."""
+    g = len(lay.gated)
+    any_on = " || ".join(f"g[{stage * g + j}] != 0" for j in range(g))
+    offsets, pos = [], 0
+    for a, b in _complement(lay.gated, lay.n_x):
+        offsets.append(f"      for (i = {a}; i < {b}; ++i) {target}[i] = r[{pos - a} + i];")
+        pos += b - a
+    return (
+        f"    res[0] = g + {stage * g}; if ({gates}(arg, res, iwork, w, 0)) return -1;\n"
+        f"    if ({any_on}) {{\n"
+        f"      res[0] = {target}; if ({rhs}(arg, res, iwork, w, 0)) return -1;\n"
+        f"    }} else {{\n"
+        f"      res[0] = r; if ({still}(arg, res, iwork, w, 0)) return -1;\n"
+        + "\n".join(offsets)
+        + "\n    }"
+    )
+
+
 def driver_source(prefix: str, specs: Mapping[str, FunctionSpec], lay: Layout) -> str:
     """C of the fixed-step driver `<prefix>_drive`; its comment block documents the call.
-    `lay.box_reads` is the span of x that `<prefix>_box` depends on."""
+    `lay.box_reads` is the span of x that `<prefix>_box` depends on.
+
+    With a gates function (`lay.gated`), each stage also evaluates `<prefix>_gates` and the
+    RK4 passes skip the spans whose gates are 0: their increments are exactly 0, so x there
+    is unchanged either way (the same values as the full passes, up to the sign of a zero)."""
     rhs, out, box = specs["rhs"], specs["outputs"], specs["box"]
     rec = specs.get("tau_ghat", out)  # what a record calls: [tau; ghat] (or all of outputs)
+    gates = specs.get("gates") if lay.gated else None
+    still = specs.get("rhs_still") if lay.gated else None
+    used = [rhs, out, box, rec] + ([gates, still] if gates else [])
     lo, hi = lay.box_reads
-    sz_arg = max(rhs.sz_arg, out.sz_arg, box.sz_arg, rec.sz_arg)
-    sz_res = max(rhs.sz_res, out.sz_res, box.sz_res, rec.sz_res)
-    sz_iw = max(rhs.sz_iw, out.sz_iw, box.sz_iw, rec.sz_iw, 1)
-    sz_w = max(rhs.sz_w, out.sz_w, box.sz_w, rec.sz_w, 1)
+    sz_arg = max(f.sz_arg for f in used)
+    sz_res = max(f.sz_res for f in used)
+    sz_iw = max([f.sz_iw for f in used] + [1])
+    sz_w = max([f.sz_w for f in used] + [1])
     n, nx, ny, width = lay.n, lay.n_x, lay.n_y, lay.record_width
-    # work = [acc (nx) | xs (nx) | k (nx) | zero noise (2n) | y (ny) | CasADi's work (sz_w)]
-    n_work = 3 * nx + 2 * n + ny + sz_w
+    n_g = len(lay.gated) if gates else 0
+    n_rest = nx - sum(b - a for a, b in lay.gated) if gates else 0
+    # work = [acc (nx) | xs (nx) | k (nx) | zero noise (2n) | y (ny) | gates (4 n_g) |
+    #         rest of xdot (n_rest) | CasADi's work (sz_w)]
+    n_work = 3 * nx + 2 * n + ny + 4 * n_g + n_rest + sz_w
     sources = [("x", lay.q[0]), ("x", lay.qd[0]), ("x", lay.qM[0]), ("x", lay.qdM[0]),
                ("x", lay.vartheta[0]), ("y", 0), ("y", n)]  # RECORD_FIELDS
     copies = "\n".join(
@@ -398,6 +557,46 @@ def driver_source(prefix: str, specs: Mapping[str, FunctionSpec], lay: Layout) -
         for j, (src, off) in enumerate(sources)
     )
     P = prefix  # noqa: N806 - reads like a macro name in the template
+    stage_args = ("ts = t; arg[0] = x;", "ts = t + half; arg[0] = xs;", "",
+                  "ts = t + h;")
+    targets = ("acc", "k", "k", "k")
+    if gates:
+        evals = [_gated_call(lay, s, targets[s], rhs.name, gates.name, still.name)
+                 for s in range(4)]
+        after = [
+            _gated_stage(lay, 1, "half"),
+            _gated_stage(lay, 2, "half"),
+            _gated_stage(lay, 3, "h"),
+            _gated_final(lay),
+        ]
+        decl = (f"\n  int sync[{n_g}], live[{n_g}], moved;"
+                f"\n  casadi_real *g = work + {3 * nx + 2 * n + ny}, "
+                f"*r = work + {3 * nx + 2 * n + ny + 4 * n_g};")
+        init = (f"\n  for (i = 0; i < {n_g}; ++i) sync[i] = live[i] = 0; "
+                "/* sync: xs == x on span i; live: acc holds a term there */")
+        moved0 = "\n    moved = 0;"
+        # the box reads x[lo:hi]: it changed if a gated span moved or an increment elsewhere
+        # in [lo, hi) is not 0
+        rest_box = [(max(a, lo), min(b, hi)) for a, b in _complement(lay.gated, nx)
+                    if max(a, lo) < min(b, hi)]
+        box_test = "".join(
+            f"\n    for (i = {a}; !moved && i < {b}; ++i) moved = acc[i] + k[i] != 0;"
+            for a, b in rest_box
+        )
+    else:
+        evals = [f"    res[0] = {targets[s]}; if ({P}_rhs(arg, res, iwork, w, 0)) return -1;"
+                 for s in range(4)]
+        after = [
+            f"    for (i = 0; i < {nx}; ++i) xs[i] = x[i] + half * acc[i];",
+            f"    for (i = 0; i < {nx}; ++i) {{ acc[i] += 2 * k[i]; xs[i] = x[i] + half * k[i]; }}",
+            f"    for (i = 0; i < {nx}; ++i) {{ acc[i] += 2 * k[i]; xs[i] = x[i] + h * k[i]; }}",
+            f"    for (i = 0; i < {nx}; ++i) x[i] += sixth * (acc[i] + k[i]);",
+        ]
+        decl, init = "\n  int moved;", ""
+        moved0 = "\n    moved = 0;"
+        box_test = (f"\n    for (i = {lo}; !moved && i < {hi}; ++i) moved = acc[i] + k[i] != 0;"
+                    if lo < hi else "")
+    w_off = 3 * nx + 2 * n + ny + 4 * n_g + n_rest
     return f"""
 /* ---- {P}_drive: fixed-step classical RK4 over {P}_rhs (rmfc-codegen) ---- */
 
@@ -444,12 +643,12 @@ CASADI_SYMBOL_EXPORT casadi_int {P}_drive(casadi_real* x, casadi_real t0, casadi
     casadi_real* out, casadi_real* box_max, casadi_real* work, casadi_int* iwork) {{
   casadi_real *acc = work, *xs = work + {nx}, *k = work + {2 * nx};
   casadi_real *zero_noise = work + {3 * nx}, *y = work + {3 * nx + 2 * n};
-  casadi_real *w = work + {3 * nx + 2 * n + ny};
+  casadi_real *w = work + {w_off};
   const casadi_real* arg[{sz_arg}];
   casadi_real* res[{sz_res}];
   casadi_real t, ts, v, half = h / 2, sixth = h / 6;
-  casadi_int step, i, n_rec = 0;
-  for (i = 0; i < {2 * n}; ++i) zero_noise[i] = 0;
+  casadi_int step, i, n_rec = 0;{decl}
+  for (i = 0; i < {2 * n}; ++i) zero_noise[i] = 0;{init}
   if (steps_per_noise < 1) steps_per_noise = 1;
   if (output_every < 1) output_every = 1;
   for (step = k0; step < k0 + n_steps; ++step) {{
@@ -463,22 +662,22 @@ CASADI_SYMBOL_EXPORT casadi_int {P}_drive(casadi_real* x, casadi_real t0, casadi
       n_rec++;
     }}
     /* k1 -> acc; the sums below keep the order of x + h/6 (((k1 + 2 k2) + 2 k3) + k4) */
-    ts = t; arg[0] = x; res[0] = acc;
-    if ({P}_rhs(arg, res, iwork, w, 0)) return -1;
-    for (i = 0; i < {nx}; ++i) xs[i] = x[i] + half * acc[i];
-    ts = t + half; arg[0] = xs; res[0] = k; /* k2 */
-    if ({P}_rhs(arg, res, iwork, w, 0)) return -1;
-    for (i = 0; i < {nx}; ++i) {{ acc[i] += 2 * k[i]; xs[i] = x[i] + half * k[i]; }}
-    if ({P}_rhs(arg, res, iwork, w, 0)) return -1; /* k3 */
-    for (i = 0; i < {nx}; ++i) {{ acc[i] += 2 * k[i]; xs[i] = x[i] + h * k[i]; }}
-    ts = t + h; /* k4 */
-    if ({P}_rhs(arg, res, iwork, w, 0)) return -1;
-    for (i = 0; i < {nx}; ++i) x[i] += sixth * (acc[i] + k[i]);
+    {stage_args[0]}
+{evals[0]}
+{after[0]}
+    {stage_args[1]} /* k2 */
+{evals[1]}
+{after[1]}
+    /* k3 */
+{evals[2]}
+{after[2]}
+    {stage_args[3]} /* k4 */
+{evals[3]}{moved0}
+{after[3]}
     /* The box violation reads x[{lo}:{hi}] only: if the step left those entries unchanged
        (zero increments, e.g. every joint in its dead zone), it is the previous one, already
-       in *box_max. */
-    for (i = {lo}; i < {hi}; ++i) if (acc[i] + k[i] != 0) break;
-    if (i < {hi}) {{
+       in *box_max. */{box_test}
+    if (moved) {{
       arg[0] = x; res[0] = &v;
       if ({P}_box(arg, res, iwork, w, 0)) return -1;
       if (v > *box_max) *box_max = v;

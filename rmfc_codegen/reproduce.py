@@ -13,7 +13,7 @@ figures `fig5_reference.png`, `fig6_tracking_clean.png`, `fig7_tracking_noise.pn
 
 Seeds: `seed` draws the random theta0 and the "near" training points of the nominal fit; the
 measurement noise uses `seed` too (config.noise.seed is replaced by it), so one seed fixes a
-run to the byte. Default step 1/32 ms: see `DEFAULT_STEP` and docs/open-parameters.md.
+run to the byte. Default step 1/64 ms: see `DEFAULT_STEP` and docs/open-parameters.md.
 """
 
 from __future__ import annotations
@@ -246,14 +246,17 @@ def run_scenarios(
 
 
 def default_step(config: RMFCConfig) -> float:
-    """The default integration step, 1/32 ms: halving it changes every RMS figure above
-    ~3 mrad by < 5 % (docs/open-parameters.md, "Integration step"); the closed loop is too
-    stiff inside the tanh layer for RK4 to converge faster than O(h)."""
+    """The default integration step, 1/64 ms: the largest power-of-two fraction of a
+    millisecond at which RK4 does not amplify rounding in the random-theta0 runs (x0 moved by
+    one ulp stays within 3e-16 rad over 20 s, with and without noise; at 1/32 ms it grows to
+    7e-6 from t = 1.3 s: RK4's stability bound crossed in the stiff tanh layer), and halving
+    it changes every RMS figure above ~3 mrad by < 5 % (docs/open-parameters.md,
+    "Integration step")."""
     del config
     return DEFAULT_STEP
 
 
-DEFAULT_STEP = 3.125e-5
+DEFAULT_STEP = 1.5625e-5
 
 
 def write_outputs(out: Path, results: Sequence[ScenarioResult], meta: dict) -> None:

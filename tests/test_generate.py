@@ -249,3 +249,62 @@ def test_integrator_backend_refuses_a_state_it_cannot_set_up():
 
     with pytest.raises(ValueError, match="use backend='driver'"):
         backends.run_integrator(Huge(), None, False)
+
+
+# --- the gated driver: RK4 passes skipped where the dead zone holds theta still -------------
+
+
+def _gate_patterns(cl, tr, x0, noise, theta0, steps_per_noise):
+    """The (gate_1, ..., gate_n) of every recorded step, from cl.gates at the recorded state
+    (the gates read q, qd, qM, qdM and the noise only)."""
+    xs = np.tile(x0, (len(tr.t), 1))
+    for name in ("q", "qd", "qM", "qdM"):
+        xs[:, getattr(cl, name)] = np.asarray(getattr(tr, name))
+    rows = [np.asarray(cl.gates(xs[k], tr.t[k], noise[min(k // steps_per_noise, len(noise) - 1)],
+                                theta0)).ravel() for k in range(len(tr.t))]
+    return {tuple(int(v) for v in r) for r in rows}
+
+
+@pytest.mark.parametrize("offset", [(0.6, -0.5), (0.3, -0.8)])
+def test_gated_driver_equals_vm_as_the_dead_zone_switches(paper_dynamics, offset):
+    """Started off the reference, each joint's dead zone switches on and off, one joint at a
+    time too: the driver (full rhs, rhs_still, skipped spans, lazily kept xs) must give the
+    VM's values exactly, and those states must really occur."""
+    cl = build_closed_loop(paper_config(), paper_dynamics)
+    rng = np.random.default_rng(3)
+    theta0 = np.concatenate([np.concatenate([rng.uniform(-10, 10, cl.controller.rules),
+                                             rng.uniform(0.02, 0.06, cl.controller.rules + 1)])
+                             for _ in range(2)])
+    x0 = initial_state(cl, theta0, q0=np.asarray(cl.config.reference.q0) + np.array(offset))
+    h, horizon = 6.25e-5, 0.2
+    noise = rng.uniform(-0.02, 0.02, (int(round(horizon / 1e-3)), 4))
+    runs = {b: simulate(cl, x0, horizon, h, noise_samples=noise, output_every=1, backend=b,
+                        progress=False) for b in ("vm", "driver")}
+    patterns = _gate_patterns(cl, runs["vm"], x0, noise, theta0, 16)
+    assert (0, 0) in patterns and (1, 1) in patterns and {(0, 1), (1, 0)} & patterns
+    for field in ("q", "qd", "tau", "ghat", "vartheta", "x_final"):
+        np.testing.assert_array_equal(getattr(runs["driver"], field), getattr(runs["vm"], field))
+    assert runs["driver"].box_violation_max == runs["vm"].box_violation_max
+
+
+def test_driver_without_gates_runs_the_plain_loop(paper_dynamics):
+    """A closed loop that offers no gates gets the plain RK4 loop (no gates function in the
+    C), with the VM's values."""
+    cl = build_closed_loop(paper_config(rule_base="per-joint"), paper_dynamics)
+    plain = replace(cl, gates=None, gated=(), rhs_still=None)
+    assert "_gates" not in generate(plain).source and "_gates" in generate(cl).source
+    theta0 = np.concatenate([np.concatenate([np.full(cl.controller.rules, 5.0),
+                                             np.full(cl.controller.rules + 1, 0.05)])] * 2)
+    x0 = initial_state(cl, theta0, q0=np.asarray(cl.config.reference.q0) + 0.3)
+    runs = {b: simulate(plain, x0, 0.05, 2.5e-4, backend=b, progress=False)
+            for b in ("vm", "driver")}
+    assert not np.array_equal(runs["vm"].theta_final, theta0)  # theta moved
+    np.testing.assert_array_equal(runs["driver"].x_final, runs["vm"].x_final)
+
+
+def test_generate_rejects_gates_without_matching_spans(paper_dynamics):
+    cl = build_closed_loop(paper_config(rule_base="per-joint"), paper_dynamics)
+    with pytest.raises(ValueError, match="gated spans"):
+        generate(replace(cl, gated=((10, 20), (15, 30))))
+    with pytest.raises(ValueError, match="rhs_still"):
+        generate(replace(cl, rhs_still=None))

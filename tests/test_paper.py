@@ -13,7 +13,7 @@ import pytest
 from rmfc_codegen import reproduce as rp
 from rmfc_codegen.cli import main
 
-TEST_STEP = 2 * rp.DEFAULT_STEP
+TEST_STEP = 6.25e-5  # 1/16 ms: a quarter of the default's cost; docs/open-parameters.md
 
 
 @pytest.fixture(scope="module")
@@ -97,3 +97,28 @@ def test_window_stats_on_a_known_signal():
     assert rms["10-20"] == [1.0, 2.0] and peak["10-20"] == [1.0, 2.0]
     short = rp.window_stats(t[:2001], err[:2001])[0]  # a 2 s run never gets into 2-10 s
     assert short["2-10"] is None and short["10-20"] is None
+
+
+def _one_ulp_growth(step: float, horizon: float) -> float:
+    """max |q difference| over `horizon` between the random-clean run from x0 and from x0
+    with q1 moved by one ulp (driver backend)."""
+    from rmfc_codegen import build, simulate
+
+    config = rp.paper_config()
+    real, _, _ = rp.paper_models()
+    theta0, _ = rp.scenario_theta0(config, "random-clean", 0, None)
+    cl = build.build_closed_loop(config, real)
+    x0 = np.asarray(build.initial_state(cl, theta0), dtype=float)
+    x1 = x0.copy()
+    x1[0] = np.nextafter(x1[0], np.inf)
+    runs = [simulate.simulate(cl, x, horizon, step, theta0=theta0, backend="driver",
+                              output_every=64, progress=False).q for x in (x0, x1)]
+    return float(np.max(np.abs(np.asarray(runs[0]) - np.asarray(runs[1]))))
+
+
+def test_default_step_keeps_rk4_from_amplifying_rounding():
+    """At the default step, one ulp in q1(0) stays at rounding level over 2 s of the
+    benchmark's scenario; at twice the step RK4 leaves its stability region in the tanh
+    layer (near t = 1.3 s) and the ulp grows by more than seven orders of magnitude."""
+    assert _one_ulp_growth(rp.DEFAULT_STEP, 2.0) < 1e-12
+    assert _one_ulp_growth(2 * rp.DEFAULT_STEP, 2.0) > 1e-9
