@@ -220,8 +220,9 @@ def main(argv: list[str] | None = None) -> dict:
     self_gap = float(np.max(np.abs(np.asarray(tr_eps.q) - q["driver"])))
     print(f"numpy within {AGREE_NUMPY:g} of the driver until t = {agree_until:.4f} s; the rhs "
           f"of the two at a perturbed initial state differ by {rhs_gap:.1e} (rounding). The "
-          f"driver against itself from q1(0) + 1 ulp: max |q difference| {self_gap:.1e}: the "
-          "closed loop amplifies rounding differences (chattering boundary layer)")
+          f"driver against itself from q1(0) + 1 ulp: max |q difference| {self_gap:.1e}: "
+          + ("rounding stays at rounding level (RK4 stable at this step)" if self_gap < 1e-12
+             else "the loop amplifies rounding (RK4 at its stability edge in the tanh layer)"))
     ok = max_dq <= AGREE_COMPILED and max_dq_numpy <= AGREE_NUMPY
     print(f"agreement {'OK' if ok else 'FAILED'} (<= {AGREE_COMPILED:g} among b, c, d; "
           f"<= {AGREE_NUMPY:g} against a)")
