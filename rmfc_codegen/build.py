@@ -561,8 +561,9 @@ def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
     # Twice: for CasADi's VM (separate sums) and for generated C (fused sums), same bits.
     start = sl["theta"].start
     gated = tuple((start + i * n_theta, start + (i + 1) * n_theta) for i in range(n))
-    fns = [_loop_functions(config, controller, accel, sl, fused, gated) for fused in (False, True)]
-    (rhs, outputs, bv_fn, _, _), (rhs_c, outputs_c, _, gates, still) = fns
+    (rhs, outputs, bv_fn, _, _), (rhs_c, outputs_c, _, gates, still) = (
+        _loop_functions(config, controller, accel, sl, fused, gated) for fused in (False, True)
+    )
     return ClosedLoop(
         controller=controller,
         config=config,
@@ -587,9 +588,10 @@ def _loop_functions(
     sl: dict[str, slice],
     fused: bool,
     gated: tuple[tuple[int, int], ...],
-) -> tuple[ca.Function, ca.Function, ca.Function, ca.Function, ca.Function]:
+) -> tuple[ca.Function, ca.Function, ca.Function, ca.Function | None, ca.Function | None]:
     """(rhs, outputs, box_violation, gates, rhs_still) of the closed loop, the rule sums
-    fused or not; rhs_still keeps the entries of xdot outside the `gated` spans."""
+    fused or not; rhs_still keeps the entries of xdot outside the `gated` spans. gates and
+    rhs_still are for generated C only: None unless fused."""
     n, rules, n_theta = config.n, controller.rules, controller.n_theta
     x = ca.MX.sym("x", sl["vartheta"].stop)
     t = ca.MX.sym("t")
@@ -624,6 +626,8 @@ def _loop_functions(
         "outputs", [x, t, noise, theta0], [ca.vertcat(terms.tau, terms.ghat, bv)], names_in, ["y"]
     )
     bv_fn = ca.Function("box_violation", [x], [bv], ["x"], ["box_violation"])
+    if not fused:
+        return rhs, outputs, bv_fn, None, None
     gate = ca.vertcat(*dead_zone_gates(terms, config.adaptation, n))
     gates = ca.Function("gates", [x, t, noise, theta0], [gate], names_in, ["gate"])
     # From the pieces, not by indexing xdot: a selection from the whole vertcat would keep
