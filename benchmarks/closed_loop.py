@@ -35,10 +35,12 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 import derive  # noqa: E402
-from rmfc_codegen import build, compile, initialise, reproduce, simulate  # noqa: E402
+from rmfc_codegen import build, compile, initialise, simulate  # noqa: E402
 from rmfc_codegen import reference_numpy as rn  # noqa: E402
 from rmfc_codegen.backends import compiled_closed_loop  # noqa: E402
 from rmfc_codegen.config import paper_config  # noqa: E402
+from rmfc_codegen.experiments import presets  # noqa: E402
+from rmfc_codegen.experiments.experiment import OUTPUT_PERIOD  # noqa: E402
 
 AGREE_COMPILED = 1e-9  # max |q difference| among vm, integrator, driver
 AGREE_NUMPY = 1e-7  # ... and against the NumPy baseline
@@ -121,8 +123,8 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
 
     config = paper_config()
-    step = reproduce.default_step(config) if args.step is None else args.step
-    every = max(1, round(reproduce.OUTPUT_PERIOD / step))
+    step = presets.DEFAULT_STEP if args.step is None else args.step
+    every = max(1, round(OUTPUT_PERIOD / step))
     plant = derive.derive_dynamics(derive.paper_arm())
     theta0 = initialise.random_theta0(config, args.seed)
     cl = build.build_closed_loop(config, plant)

@@ -7,7 +7,7 @@ machine, beside the same step (`export.sampled_step`) in CasADi's virtual machin
 ratio. Each is the best of `--repeats` runs over `--steps` steps:
 - C native: a small C loop around NAME_step, built with gcc -O2 (the package Makefile's
   default) and with -O3 -march=native, timed with clock_gettime(CLOCK_PROCESS_CPUTIME_ID);
-- C via cffi: NAME_step called from a Python loop (what sampled.HostController pays);
+- C via cffi: NAME_step called from a Python loop (what export.HostController pays);
 - CasADi VM: the step folded over the steps with `mapaccum` in one call, so that neither
   Python nor the numpy -> DM conversion of the 2.5k-entry state is counted.
 Target: n = 2 full grid, under 20 us per step in double (C native). Also printed: the
@@ -37,8 +37,8 @@ import numpy as np  # noqa: E402
 import derive  # noqa: E402
 from rmfc_codegen import export  # noqa: E402
 from rmfc_codegen.build import build_controller  # noqa: E402
+from rmfc_codegen.export import HostController  # noqa: E402
 from rmfc_codegen.initialise import random_theta0  # noqa: E402
-from rmfc_codegen.sampled import HostController  # noqa: E402
 
 PREFIX = "rmfc_bench"
 

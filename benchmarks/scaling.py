@@ -9,7 +9,7 @@ grid (N = K^(2n)) for n <= 3 and the refusal beyond. For each row:
 - rhs: compiled right-hand side per call, from the C RK4 driver (4 calls per step) over
   RHS_STEPS steps, best of REPEATS (it includes the driver's own per-step work);
 - sim s / wall s: simulated seconds per wall-clock second of the driver at the step the
-  arm's defaults choose (`arms.default_step`), over SIM_SECONDS simulated (or at most
+  arm's defaults choose (`design.default_step`), over SIM_SECONDS simulated (or at most
   MAX_STEPS steps).
 
     python benchmarks/scaling.py [--labels 5] [--max-n 6] [--no-grid3]
@@ -29,7 +29,8 @@ import numpy as np
 
 import derive
 from derive.arm import arm_from_mapping, arm_to_mapping
-from rmfc_codegen import arms, build, simulate
+from rmfc_codegen import build, design, simulate
+from rmfc_codegen.experiments import setup as arm_setup
 
 SIM_SECONDS = 1.0
 MAX_STEPS = 4000  # the n = 3 grid takes ~1.5 ms a step: cap its run
@@ -57,10 +58,10 @@ def driver_seconds(cl: object, x0: np.ndarray, theta0: np.ndarray, step: float,
 def measure(arm: derive.Arm, dyn: derive.Dynamics, derive_s: float, rule_base: str,
             labels: int, cache: Path) -> dict:
     """One row of the table."""
-    setup = arms.setup_for(arm, rule_base=rule_base, labels=labels, dynamics=dyn)
-    made = arms.generate_arm(setup, cache=cache)
+    setup = arm_setup.setup_for(arm, rule_base=rule_base, labels=labels, dynamics=dyn)
+    made = arm_setup.generate_arm(setup, cache=cache)
     cl, rep = made.closed_loop, made.report
-    theta0 = arms.random_theta0(setup.config, 0)  # timing only: no least-squares fit
+    theta0 = design.random_theta0_in_box(setup.config, 0)  # timing only: no least-squares fit
     x0 = build.initial_state(cl, theta0)
     driver_seconds(cl, x0, theta0, setup.step, 10)  # warm up (loads the library)
     steps = min(MAX_STEPS, int(round(SIM_SECONDS / setup.step)))
@@ -98,7 +99,7 @@ def markdown(rows: list[dict]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--labels", type=int, default=arms.DEFAULT_LABELS)
+    parser.add_argument("--labels", type=int, default=design.DEFAULT_LABELS)
     parser.add_argument("--max-n", type=int, default=6)
     parser.add_argument("--no-grid3", action="store_true",
                         help="skip the n = 3 full grid (K^6 rules per joint)")
@@ -117,7 +118,7 @@ def main() -> None:
             if n <= 2 or (n == 3 and not args.no_grid3):
                 rows.append(measure(arm, dyn, derive_s, "grid", args.labels, Path(tmp)))
                 print(markdown(rows[-1:]).splitlines()[-1], flush=True)
-            elif 2 * n > arms.MAX_GRID_INPUTS:
+            elif 2 * n > design.MAX_GRID_INPUTS:
                 rows.append(refused_row(n, args.labels))
     print()
     print(f"Arms: first n links of ur5_like; K = {args.labels} labels per input; "

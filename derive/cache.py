@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 import tempfile
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -28,9 +29,8 @@ FORMAT = 1
 
 
 def package_version() -> str:
+    """The installed package's version (part of the cache key)."""
     try:
-        from importlib.metadata import version
-
         return version("rmfc-codegen")
     except Exception:  # not installed (running from a source tree)
         return "0+unknown"

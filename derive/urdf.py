@@ -10,19 +10,7 @@ and the reason: ``floating`` / ``planar`` / unknown joint types, ``mimic`` joint
 trees (two moving chains below one link), closed chains (a link that is the child of two
 joints), several roots, a moving body without mass, zero joint axes.
 
-Why the chain is converted to standard Denavit-Hartenberg form: the derive stage derives DH
-chains, and every serial chain of 1-DOF joints has an exact DH description (Spong,
-Hutchinson, Vidyasagar, "Robot Modeling and Control", Sec. 3.3) once the base frame is
-chosen with z_0 along the first joint axis. The base frame's pose does not enter the
-dynamics except through gravity, which is rotated into it. So the conversion is exact: DH
-frame i is rigidly attached to the same body as the URDF child link of joint i, and each
-body's com and inertia are re-expressed in that frame.
-
-Conversion (all at q = 0, in the URDF root frame): joint i's axis line (point p_i, unit u_i)
-is z_{i-1}; frame i's x axis is the common normal from z_{i-1} to z_i and its origin is
-where that normal meets z_i (parallel axes: the normal through o_{i-1}; coincident or
-intersecting axes: the standard special cases); the last frame is z_{n-1} turned by q_n.
-Then a_i, d_i, alpha_i, theta_i follow from o_i - o_{i-1} and the axes.
+Why the chain is converted to standard Denavit-Hartenberg form, and how: `derive.dh`.
 """
 
 from __future__ import annotations
@@ -36,18 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from .arm import Arm, ArmError, DHLink, PlanarLink, arm_from_mapping
+from .arm import Arm, ArmError, DHLink, PlanarLink, arm_from_mapping, load_arm
+from .dh import GEOM_TOL, SNAP, clean, dh_frames, matrix_rpy, perpendicular, unit
+from .dh import DHFrames as DHFrames  # re-exported
+from .dh import rpy_matrix as rpy_matrix  # re-exported (URDF's rotation convention)
 
 # Gravity of an imported URDF in its root frame: URDF has no gravity element and ROS's
 # convention is z up, so the default is 9.81 m/s^2 along -z.
 DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
 MOVING = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}
-# Tolerance of the geometric tests (parallel / intersecting axes), in metres and radians.
-# URDF numbers carry ~6-17 significant digits; 1e-9 is far below any physical feature.
-GEOM_TOL = 1e-9
-# Entries below this (m or rad) are rounding of an exact 0 and are snapped to it, so the
-# symbolic derivation does not carry products of 1e-17 terms.
-SNAP = 1e-12
 
 
 # --- plain data of a parsed chain -------------------------------------------------------------
@@ -93,122 +78,6 @@ class UrdfImport:
     chain: UrdfChain
 
 
-# --- small geometry -------------------------------------------------------------------------
-
-
-def rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """URDF rotation of roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll) (fixed axes x, y, z)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), \
-        math.cos(y), math.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def matrix_rpy(rot: np.ndarray) -> tuple[float, float, float]:
-    """Inverse of `rpy_matrix` (pitch in [-pi/2, pi/2]; at the poles roll takes it all)."""
-    pitch = math.atan2(-rot[2, 0], math.hypot(rot[0, 0], rot[1, 0]))
-    if math.hypot(rot[0, 0], rot[1, 0]) < 1e-12:  # gimbal lock: yaw and roll share one axis
-        return (math.atan2(-rot[1, 2], rot[1, 1]), pitch, 0.0)
-    return (math.atan2(rot[2, 1], rot[2, 2]), pitch, math.atan2(rot[1, 0], rot[0, 0]))
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
-
-
-def _perpendicular(z: np.ndarray) -> np.ndarray:
-    """A unit vector perpendicular to z, as close as possible to the root x axis (then y):
-    any choice is exact; this one keeps round trips of z-up arms tidy."""
-    for e in np.eye(3):
-        v = e - (e @ z) * z
-        if np.linalg.norm(v) > 1e-6:
-            return _unit(v)
-    raise AssertionError("no perpendicular")  # pragma: no cover - unreachable for |z| = 1
-
-
-def _angle(a: np.ndarray, b: np.ndarray, about: np.ndarray) -> float:
-    """Signed angle turning unit a onto unit b about the unit axis `about` (a, b perp. to it)."""
-    return math.atan2(float(np.cross(a, b) @ about), float(a @ b))
-
-
-def _snap(x: float) -> float:
-    return 0.0 if abs(x) < SNAP else float(x)
-
-
-def _snap_angle(x: float) -> float:
-    """Angles within SNAP of a multiple of pi/2 become that multiple (so derive's own snap of
-    cos/sin to exact 0, +-1 applies)."""
-    k = round(x / (math.pi / 2))
-    return k * (math.pi / 2) if abs(x - k * (math.pi / 2)) < SNAP else float(x)
-
-
-def _clean(a: np.ndarray) -> np.ndarray:
-    """Entries below SNAP relative to the largest one are rounding noise: make them 0."""
-    scale = float(np.max(np.abs(a))) if a.size else 0.0
-    out = np.where(np.abs(a) < SNAP * max(scale, 1e-300), 0.0, a)
-    return out + 0.0  # turn -0.0 into 0.0
-
-
-# --- Denavit-Hartenberg conversion ------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DHFrames:
-    """Standard-DH parameters of a chain and its frames at q = 0 (root frame):
-    frame i has rotation rotations[i] (columns x_i, y_i, z_i) and origin origins[i],
-    i = 0..n; params[i] = (a, alpha, d, theta) of joint i + 1."""
-
-    params: tuple[tuple[float, float, float, float], ...]
-    rotations: tuple[np.ndarray, ...]
-    origins: tuple[np.ndarray, ...]
-
-
-def _common_normal(o: np.ndarray, z1: np.ndarray, p: np.ndarray, z2: np.ndarray,
-                   x_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(x_i, o_i): the common normal from line (o, z1) to line (p, z2) and its foot on the
-    second line. Parallel lines: the normal through o (d_i = 0); coincident: x_prev."""
-    cross = np.cross(z1, z2)
-    if np.linalg.norm(cross) < GEOM_TOL:  # parallel (or coincident) axes
-        r = p - o
-        r_perp = r - (r @ z1) * z1
-        if np.linalg.norm(r_perp) < GEOM_TOL:
-            return x_prev, o
-        return _unit(r_perp), o + r_perp
-    w = o - p
-    b, dd, e = z1 @ z2, z1 @ w, z2 @ w
-    denom = 1.0 - b * b
-    s, t = (b * e - dd) / denom, (e - b * dd) / denom
-    c1, c2 = o + s * z1, p + t * z2
-    gap = c2 - c1
-    x = _unit(gap) if np.linalg.norm(gap) > GEOM_TOL else _unit(cross)
-    return x, c2
-
-
-def dh_frames(points: Sequence[Sequence[float]], axes: Sequence[Sequence[float]]) -> DHFrames:
-    """Standard-DH description of the joint axis lines (point, unit direction) at q = 0."""
-    n = len(axes)
-    pts = [np.asarray(p, float) for p in points]
-    z = [_unit(np.asarray(u, float)) for u in axes] + [_unit(np.asarray(axes[-1], float))]
-    o, x = pts[0].copy(), _perpendicular(z[0])
-    rotations, origins, params = [np.column_stack([x, np.cross(z[0], x), z[0]])], [o], []
-    for i in range(1, n + 1):
-        if i < n:
-            x_new, o_new = _common_normal(o, z[i - 1], pts[i], z[i], x)
-        else:  # the last frame: z_n = z_{n-1}, same origin, no offsets
-            x_new, o_new = x, o
-        step = o_new - o
-        a, d = float(step @ x_new), float(step @ z[i - 1])
-        alpha = _angle(z[i - 1], z[i], x_new)
-        theta = _angle(x, x_new, z[i - 1])
-        params.append((_snap(a), _snap_angle(alpha), _snap(d), _snap_angle(theta)))
-        o, x = o_new, x_new
-        rotations.append(np.column_stack([x, np.cross(z[i], x), z[i]]))
-        origins.append(o)
-    return DHFrames(tuple(params), tuple(rotations), tuple(origins))
-
-
 # --- parsing and topology ---------------------------------------------------------------------
 
 
@@ -233,14 +102,14 @@ def _parse(path: Path) -> Any:
     """The yourdfpy Robot of a file, or ArmError naming the file."""
     if not path.is_file():
         raise ArmError([f"{path}: file not found"])
-    try:
+    try:  # lazy: yourdfpy (with trimesh) takes ~0.8 s to import; only URDF reading needs it
         import yourdfpy
     except ImportError:  # pragma: no cover - a dependency of the package
         raise ArmError([f"{path}: reading URDF needs the package yourdfpy "
                         "(pip install yourdfpy)"]) from None
     # yourdfpy falls back to a recovering parser on broken XML; a truncated file must be an
     # error, so the XML is checked strictly first (lxml is yourdfpy's own XML library).
-    from lxml import etree
+    from lxml import etree  # lazy: comes with yourdfpy, not a dependency of its own
 
     try:
         root = etree.parse(str(path)).getroot()
@@ -383,7 +252,7 @@ def chain_of(robot: Any, source: str) -> UrdfChain:
         for j in children[link]:
             child_pose = pose @ _origin(j.origin)
             if j.type in MOVING:
-                axis = _unit(child_pose[:3, :3] @ np.asarray(j.axis, float))
+                axis = unit(child_pose[:3, :3] @ np.asarray(j.axis, float))
                 lim = j.limit
                 limits = None
                 if j.type != "continuous" and lim is not None and lim.lower is not None \
@@ -421,9 +290,9 @@ def chain_to_mapping(chain: UrdfChain, gravity: Sequence[float] = DEFAULT_GRAVIT
     for i, (joint, body) in enumerate(zip(chain.joints, chain.bodies, strict=True)):
         a, alpha, d, theta = frames.params[i]
         rot, origin = frames.rotations[i + 1], frames.origins[i + 1]
-        com = _clean(rot.T @ (np.asarray(body.com) - origin))
+        com = clean(rot.T @ (np.asarray(body.com) - origin))
         com = np.where(np.abs(com) < SNAP, 0.0, com) + 0.0
-        inertia = _clean(rot.T @ np.asarray(body.inertia) @ rot)
+        inertia = clean(rot.T @ np.asarray(body.inertia) @ rot)
         inertia = 0.5 * (inertia + inertia.T)
         links.append({
             "joint": joint.joint, "a": a, "alpha": alpha, "d": d, "theta": theta,
@@ -432,7 +301,7 @@ def chain_to_mapping(chain: UrdfChain, gravity: Sequence[float] = DEFAULT_GRAVIT
             "name": _identifier(body.name, taken_links),
             "joint_name": _identifier(joint.name, taken_joints),
         })
-    g0 = _clean(frames.rotations[0].T @ np.asarray(gravity, float))
+    g0 = clean(frames.rotations[0].T @ np.asarray(gravity, float))
     out = {"kind": "dh", "gravity": [float(v) for v in g0], "links": links}
     name = re.sub(r"\W", "_", chain.name)
     if name and name.isidentifier():
@@ -461,8 +330,6 @@ def load_urdf(path: str | Path, gravity: Sequence[float] = DEFAULT_GRAVITY) -> A
 
 def load_any(path: str | Path) -> Arm:
     """An arm file by its suffix: ``.urdf`` through `load_urdf`, anything else as TOML."""
-    from .arm import load_arm
-
     path = Path(path)
     return load_urdf(path) if path.suffix.lower() == ".urdf" else load_arm(path)
 
@@ -496,7 +363,7 @@ def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if np.linalg.norm(v) < 1e-15:
         if c > 0:
             return np.eye(3)
-        axis = _perpendicular(a)  # half turn about any axis perpendicular to a
+        axis = perpendicular(a)  # half turn about any axis perpendicular to a
         return 2 * np.outer(axis, axis) - np.eye(3)
     k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
     return np.eye(3) + k + k @ k / (1 + c)

@@ -3,7 +3,7 @@ with the per-joint rule base, side by side.
 
 Full grid: every joint's rules read all six inputs, N = K^6 rules per joint (729 for K = 3,
 15 625 for K = 5); per joint: joint i's rules read (q_i, qd_i), N = K^2. Same arm, reference
-model, labels, open-parameter recipe (`rmfc_codegen.arms`), disturbance of eq. 32's kind and
+model, labels, open-parameter recipe (`rmfc_codegen.design`), disturbance of eq. 32's kind and
 theta0 (least squares on the arm's model); the plant starts 0.3 rad off the reference.
 
     python examples/planar_3link.py [--horizon 10] [--labels 3] [--out DIR]
@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from derive.arm import ARMS_DIR
-from rmfc_codegen import arms
+from rmfc_codegen import design
+from rmfc_codegen.experiments import metrics, presets, runner, writer
+from rmfc_codegen.experiments import setup as arm_setup
 
 ARM = ARMS_DIR / "planar_3link.toml"
 OFFSET = 0.3  # rad: initial error of every joint
@@ -30,11 +32,12 @@ RULE_BASES = ("grid", "per-joint")
 
 
 def run(rule_base: str, horizon: float, labels: int, progress: bool = False
-        ) -> tuple[arms.ArmSetup, object, float]:
-    """(setup, reproduce.ScenarioResult, wall seconds) of one rule base."""
+        ) -> tuple[arm_setup.ArmSetup, object, float]:
+    """(setup, runner.Result, wall seconds) of one rule base."""
     start = time.perf_counter()
-    setup = arms.setup_arm(ARM, rule_base=rule_base, labels=labels)
-    result = arms.simulate_arm(setup, horizon=horizon, offset=OFFSET, progress=progress)
+    setup = arm_setup.setup_arm(ARM, rule_base=rule_base, labels=labels)
+    result = runner.run(presets.arm_experiment(setup, horizon=horizon, offset=OFFSET),
+                        progress=progress)
     return setup, result, time.perf_counter() - start
 
 
@@ -53,7 +56,7 @@ def comparison_figure(path: Path, runs: dict[str, tuple]) -> Path:
         for j in range(err.shape[1]):
             axes[0, col].plot(tr.t, err[:, j], lw=0.9, label=f"joint {j + 1}")
             axes[1, col].plot(tr.t, tr.tau[:, j], lw=0.5, label=f"joint {j + 1}")
-        n_rules = arms.rules_per_joint(name, setup.config.n, setup.config.labels[0].count)
+        n_rules = design.rules_per_joint(name, setup.config.n, setup.config.labels[0].count)
         axes[0, col].set_title(f"{name}: N = {n_rules:,} rules per joint")
         axes[0, col].set_ylabel("$q - q_M$ (rad)")
         axes[1, col].set_ylabel(r"$\tau$ (N m)")
@@ -79,14 +82,15 @@ def main() -> None:
     for name in RULE_BASES:
         runs[name] = run(name, args.horizon, args.labels, progress=True)
         setup, result, seconds = runs[name]
-        arms.write_run(out / name, setup, result, {
+        writer.write_results(out / name, [result], {
             "arm": setup.name, "rule_base": name, "horizon": args.horizon,
-            "step": setup.step, "offset": OFFSET, "config": repr(setup.config)})
+            "step": setup.step, "offset": OFFSET, "config": repr(setup.config)},
+            joints_title=setup.name)
     print(f"{'rule base':<10} {'N':>7} {'states':>7} {'step':>8} {'wall s':>7}  "
           "RMS q - qM over the last half (per joint)")
     for name, (setup, result, seconds) in runs.items():
-        _, last = arms.convergence(result.trajectory)
-        n_rules = arms.rules_per_joint(name, setup.config.n, args.labels)
+        _, last = metrics.convergence(result.trajectory)
+        n_rules = design.rules_per_joint(name, setup.config.n, args.labels)
         states = 4 * 3 + 3 * (2 * n_rules + 1) + 3
         print(f"{name:<10} {n_rules:>7,} {states:>7,} {setup.step:>8g} {seconds:>7.1f}  "
               + "  ".join(f"{v:.4f}" for v in last)

@@ -43,6 +43,7 @@ from rmfc_codegen.compile import (
     simulation_flags,
 )
 from rmfc_codegen.generate import GeneratedModel, generate
+from rmfc_codegen.run_plan import Plan
 
 # Steps per cffi call of the driver (about 0.1 s at n = 2): the progress bar's resolution.
 DRIVER_CHUNK_STEPS = 2000
@@ -87,7 +88,7 @@ class _DriverState:
     box_max: np.ndarray
 
 
-def run_driver(cl: object, plan: object, progress: bool) -> tuple[np.ndarray, np.ndarray, float]:
+def run_driver(cl: object, plan: Plan, progress: bool) -> tuple[np.ndarray, np.ndarray, float]:
     """Backend "driver": `<p>_drive` over the whole horizon, DRIVER_CHUNK_STEPS per call."""
     cm = compiled_closed_loop(cl)
     lib, prefix = cm.lib, cm.model.prefix
@@ -188,7 +189,7 @@ _CHUNKS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def run_integrator(
-    cl: object, plan: object, progress: bool
+    cl: object, plan: Plan, progress: bool
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Backend "integrator": CasADi's RK4 integrator over the compiled rhs (casadi.external)."""
     if cl.n_x > INTEGRATOR_MAX_STATES:

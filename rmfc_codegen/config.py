@@ -13,6 +13,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+# ConfigError (raised by validate_config) lives with the library's other errors; importable
+# from here as before.
+from rmfc_codegen.errors import ConfigError
+
 RULE_BASES = ("grid", "per-joint")
 
 
@@ -95,7 +99,7 @@ class Adaptation:
     (beta_max, omega_min, omega_max, vartheta_max), eps_theta, r_vartheta, vartheta0.
     Per-joint tuples have one entry per joint. The defaults are for the paper's arm and
     scenarios; each follows from a number of the nominal model or the noise, measured by
-    `rmfc_codegen.reproduce.design_numbers()` (docs/open-parameters.md has the runs):
+    `rmfc_codegen.design.design_numbers()` (docs/open-parameters.md has the runs):
 
     - d0 = (0.84, 0.245): max |b^T P_i n| over the noise box, (|p21| + |p22|) * 0.056 with
       b^T P_1 = (5, 10), b^T P_2 = (1.25, 3.125). Inside it s_i may be noise alone, so no
@@ -161,10 +165,6 @@ class RMFCConfig:
 def paper_config(**changes: object) -> RMFCConfig:
     """The paper's two-link configuration (Section V), with keyword overrides."""
     return replace(RMFCConfig(), **changes)
-
-
-class ConfigError(ValueError):
-    """A configuration value out of its bounds; the message names the field and the bound."""
 
 
 def _finite(name: str, value: float) -> None:
@@ -283,7 +283,7 @@ def paper_config_for_joints(
 ) -> RMFCConfig:
     """The paper's configuration stretched to n joints, each per-joint value cycled over the
     paper's two (joint 3 gets joint 1's, ...). For synthetic n-joint checks and benchmarks of
-    the code generation; a real arm gets its own values from `rmfc_codegen.arms`."""
+    the code generation; a real arm gets its own values from `rmfc_codegen.design`."""
     base = paper_config()
 
     def cyc(values: tuple) -> tuple:

@@ -8,9 +8,11 @@ reshape), so generated C is a few loops over N instead of N unrolled products
 
 A rule base is data (`RuleBase`): for each joint, the inputs its rules read; its rules are the
 full grid over those inputs' labels, numbered with the first input read varying slowest
-(`RuleBase.label_table`). The NumPy functions at the end (eqs. 6, 12, 13) describe the
-consequent side of one rule; the controller of `build.py` never evaluates them, it uses their
-closed-form result (eq. 15), and the tests check that the two agree.
+(`RuleBase.label_table`). `firing_function` / `firing_values` evaluate the same firing
+strengths as numbers (for the initial parameters and design code: the one implementation the
+controller uses, never the NumPy reference). The NumPy functions at the end (eqs. 6, 12, 13)
+describe the consequent side of one rule; the controller of `build.py` never evaluates them,
+it uses their closed-form result (eq. 15), and the tests check that the two agree.
 """
 
 from __future__ import annotations
@@ -107,6 +109,33 @@ def firing_strengths(xbar: ca.MX, labels: Sequence[Labels], base: RuleBase) -> l
             cache[inputs] = kron_vectors([memberships[k] for k in inputs])
         out.append(cache[inputs])
     return out
+
+
+def firing_function(config: RMFCConfig) -> ca.Function:
+    """`firing_strengths` of `config`'s rule base as a Function xbar (2n) -> (mu_1, .., mu_n),
+    mu_i the N_i firing strengths joint i uses (eq. 5), for numbers (`firing_values`)."""
+    base = rule_base(config)
+    xbar = ca.MX.sym("xbar", 2 * config.n)
+    mu = firing_strengths(xbar, config.labels, base)
+    names = [f"mu_{i + 1}" for i in range(config.n)]
+    return ca.Function("firing_strengths", [xbar], mu, ["xbar"], names)
+
+
+def firing_values(config: RMFCConfig, points: np.ndarray) -> np.ndarray:
+    """The firing strengths of each joint at each point: array (n, K, N) for points (K x 2n),
+    by `firing_function` mapped over the points (the controller's own arithmetic). Every
+    joint must have the same number N of rules."""
+    points = np.asarray(points, dtype=float)
+    n = config.n
+    if points.ndim != 2 or points.shape[1] != 2 * n or len(points) < 1:
+        raise ValueError(f"points must be an array K x 2n = K x {2 * n}, got {points.shape}")
+    base = rule_base(config)
+    if len({base.rules(i) for i in range(n)}) != 1:
+        raise ValueError("firing_values: every joint needs the same number of rules")
+    mapped = firing_function(config).map(len(points))
+    out = mapped(points.T)
+    out = [out] if n == 1 else out
+    return np.stack([np.asarray(mu).T for mu in out])
 
 
 def phi_term(mu: ca.MX) -> ca.MX:

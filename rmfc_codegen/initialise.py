@@ -17,10 +17,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from rmfc_codegen.config import RMFCConfig
-from rmfc_codegen.reference_numpy import kron_all, memberships
+from rmfc_codegen.fuzzy import firing_values
 
 BETA_RANGE = (-10.0, 10.0)  # paper Section V: beta uniform in (-10, 10)
 OMEGA_RANGE = (0.0, 2.0)  # paper Section V: omega uniform in (0, 2)
@@ -145,21 +146,11 @@ def training_points(
 
 
 def firing_matrix(config: RMFCConfig, points: np.ndarray) -> np.ndarray:
-    """mu of each joint at each point: array (n, K, N) (eq. 5, the rule order of
-    `reference_numpy`)."""
-    n = config.n
-    out = np.empty((n, len(points), rule_count(config)))
-    for k, x in enumerate(points):
-        per_input = [
-            memberships(np.asarray(lab.centres), np.asarray(lab.widths), x[j])
-            for j, lab in enumerate(config.labels)
-        ]
-        for i in range(n):
-            if config.rule_base == "grid":
-                out[i, k] = kron_all(per_input)
-            else:
-                out[i, k] = kron_all([per_input[i], per_input[n + i]])
-    return out
+    """mu of each joint at each point: array (n, K, N) (eq. 5), evaluated by the
+    controller's own firing strengths (`fuzzy.firing_values`), so the fit sees the numbers
+    the controller will compute."""
+    rule_count(config)  # checks the labels and the rule base
+    return firing_values(config, points)
 
 
 def nominal_targets(nominal: object, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -238,8 +229,6 @@ def nominal_theta0(
     firing matrix: no dense N x N Hessian is ever formed.
     `targets` = (f0, g0) (K x n each) replaces the nominal model (for tests).
     """
-    import casadi as ca
-
     n, N = config.n, rule_count(config)
     if not (
         isinstance(regulariser, (int, float)) and regulariser > 0 and math.isfinite(regulariser)

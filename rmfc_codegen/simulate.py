@@ -1,4 +1,8 @@
-"""Fixed-step simulation of the closed loop (`build.ClosedLoop`).
+"""Fixed-step simulation of the closed loop (`build.ClosedLoop`): `simulate`, which checks
+the run (`run_plan.make_plan`), dispatches it to a backend (`BACKENDS`: "vm" here, the
+compiled "integrator" and "driver" in `rmfc_codegen.backends`) and gathers the
+`Trajectory`. Integration: classical RK4 of the closed loop's rhs (plant eq. 1, reference
+eq. 3, control eq. 15, adaptation eqs. 24-28).
 
 Backend "vm": a classical RK4 step built as a CasADi Function over `rhs`, accumulated
 (`mapaccum`) over the steps between two output samples and again over the samples of a
@@ -16,8 +20,6 @@ every step.
 
 from __future__ import annotations
 
-import math
-import numbers
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,8 +28,20 @@ import casadi as ca
 import numpy as np
 from tqdm import tqdm
 
+from rmfc_codegen.backends import run_driver, run_integrator
 from rmfc_codegen.build import ClosedLoop
-from rmfc_codegen.config import RMFCConfig
+from rmfc_codegen.run_plan import Plan, make_noise_samples, make_plan
+
+__all__ = [
+    "BACKENDS",
+    "CHUNK_DOUBLES",
+    "CHUNK_STEPS",
+    "Plan",
+    "Trajectory",
+    "make_noise_samples",  # (rmfc_codegen.run_plan)
+    "rk4_step",
+    "simulate",
+]
 
 # Steps per chunk of the VM backend: large enough that Python's per-chunk cost (moving the
 # state in and out) is negligible, small enough for a responsive progress bar.
@@ -52,99 +66,6 @@ class Trajectory:
     box_violation_max: float
     theta_final: np.ndarray  # (n(2N+1),)
     x_final: np.ndarray  # (n_x,)
-
-
-def make_noise_samples(config: RMFCConfig, horizon: float) -> np.ndarray:
-    """(M x 2n) measurement-noise samples [n_p, n_v] for `horizon` seconds: independent,
-    uniform in [noise.low, noise.high], one per noise period, from noise.seed (spec Sec. 5)."""
-    count = max(1, math.ceil(horizon / config.noise.period - 1e-9))
-    rng = np.random.default_rng(config.noise.seed)
-    return rng.uniform(config.noise.low, config.noise.high, size=(count, 2 * config.n))
-
-
-def _is_real(value: object) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
-def _whole_ratio(name: str, value: float, step: float) -> int:
-    ratio = value / step
-    k = round(ratio)
-    if k < 1 or abs(ratio - k) > 1e-9 * max(1.0, ratio):
-        raise ValueError(f"{name} = {value!r} must be a whole multiple of step = {step!r}")
-    return int(k)
-
-
-@dataclass(frozen=True)
-class _Plan:
-    """The validated numbers of one run."""
-
-    steps: int
-    step: float
-    output_every: int
-    steps_per_noise: int
-    noise: np.ndarray  # (M x 2n), M >= steps / steps_per_noise
-    theta0: np.ndarray
-    x0: np.ndarray
-    t0: float
-
-
-def _plan(
-    cl: ClosedLoop,
-    x0: np.ndarray,
-    horizon: float,
-    step: float,
-    noise_samples: np.ndarray | None,
-    theta0: np.ndarray | None,
-    output_every: int,
-    t0: float,
-) -> _Plan:
-    config = cl.controller.config
-    x0 = np.asarray(x0, dtype=float).ravel()
-    if x0.size != cl.n_x:
-        raise ValueError(f"x0 has {x0.size} entries: the closed loop's state has {cl.n_x}")
-    if not np.all(np.isfinite(x0)):
-        first = int(np.flatnonzero(~np.isfinite(x0))[0])
-        raise ValueError(f"x0 has non-finite entries (first at index {first})")
-    if not (_is_real(step) and math.isfinite(step) and step > 0):
-        raise ValueError(f"step = {step!r}: must be a finite number > 0")
-    if not (_is_real(horizon) and math.isfinite(horizon) and horizon > 0):
-        raise ValueError(f"horizon = {horizon!r}: must be a finite number > 0")
-    steps = _whole_ratio("horizon", horizon, step)
-    if not (isinstance(output_every, int | np.integer) and output_every >= 1):
-        raise ValueError(f"output_every = {output_every!r}: must be an integer >= 1")
-    if steps % output_every:
-        raise ValueError(
-            f"output_every = {output_every}: must divide the number of steps ({steps})"
-        )
-    if noise_samples is None and not config.noise.enabled:
-        # no noise: nothing is held, so the noise period does not constrain the step
-        steps_per_noise = 1
-        noise_samples = np.zeros((steps, 2 * config.n))
-    else:
-        steps_per_noise = _whole_ratio(
-            "noise_period (config.noise.period)", config.noise.period, step
-        )
-        if noise_samples is None:
-            noise_samples = make_noise_samples(config, horizon)
-    needed = math.ceil(steps / steps_per_noise)
-    noise = np.asarray(noise_samples, dtype=float)
-    if noise.ndim != 2 or noise.shape[1] != 2 * config.n or noise.shape[0] < needed:
-        raise ValueError(
-            f"noise_samples has shape {noise.shape}: needs ({needed}, {2 * config.n}) or more "
-            "rows (one row [n_p, n_v] per noise period)"
-        )
-    if not np.all(np.isfinite(noise)):
-        raise ValueError("noise_samples has non-finite entries")
-    if theta0 is None:
-        theta0 = x0[cl.theta]
-    theta0 = np.asarray(theta0, dtype=float).ravel()
-    if theta0.size != cl.n_p or not np.all(np.isfinite(theta0)):
-        raise ValueError(f"theta0: needs {cl.n_p} finite entries (got {theta0.size})")
-    if not (_is_real(t0) and math.isfinite(t0)):
-        raise ValueError(f"t0 = {t0!r}: must be a finite number")
-    return _Plan(
-        steps, float(step), int(output_every), steps_per_noise, noise, theta0, x0, float(t0)
-    )
 
 
 # --- VM backend ----------------------------------------------------------------------------
@@ -229,7 +150,7 @@ def _cached_chunk(cl: ClosedLoop, step: float, every: int, samples: int) -> ca.F
     return per_loop[key]
 
 
-def _run_vm(cl: ClosedLoop, plan: _Plan, progress: bool) -> tuple[np.ndarray, np.ndarray, float]:
+def _run_vm(cl: ClosedLoop, plan: Plan, progress: bool) -> tuple[np.ndarray, np.ndarray, float]:
     """Records (r x K-1 at the start of each output interval), x_final, box_violation_max."""
     every = plan.output_every
     intervals = plan.steps // every
@@ -255,16 +176,14 @@ def _run_vm(cl: ClosedLoop, plan: _Plan, progress: bool) -> tuple[np.ndarray, np
 
 
 # A backend runs a validated plan: (closed_loop, plan, progress) -> (records, x_final, bv_max).
-BACKENDS: dict[str, Callable[[ClosedLoop, _Plan, bool], tuple[np.ndarray, np.ndarray, float]]] = {
+# "vm" is CasADi's virtual machine (above); the compiled ones (rmfc_codegen/backends.py) run
+# the generated C through CasADi's RK4 integrator over casadi.external ("integrator") or the
+# C driver loop ("driver").
+BACKENDS: dict[str, Callable[[ClosedLoop, Plan, bool], tuple[np.ndarray, np.ndarray, float]]] = {
     "vm": _run_vm,
+    "integrator": run_integrator,
+    "driver": run_driver,
 }
-
-# Compiled backends (codegen helper, rmfc_codegen/backends.py): the generated C through
-# CasADi's RK4 integrator over casadi.external ("integrator"), and the C driver loop ("driver").
-from rmfc_codegen.backends import run_driver, run_integrator  # noqa: E402
-
-BACKENDS["integrator"] = run_integrator
-BACKENDS["driver"] = run_driver
 
 
 def simulate(
@@ -292,7 +211,7 @@ def simulate(
     if backend not in BACKENDS:
         raise ValueError(f"backend = {backend!r}: must be one of {sorted(BACKENDS)}")
     cl = closed_loop
-    plan = _plan(cl, x0, horizon, step, noise_samples, theta0, output_every, t0)
+    plan = make_plan(cl, x0, horizon, step, noise_samples, theta0, output_every, t0)
     records, x_final, bv_max = BACKENDS[backend](cl, plan, progress)
     last_noise = plan.noise[min(plan.steps // plan.steps_per_noise, plan.noise.shape[0] - 1)]
     final = np.asarray(

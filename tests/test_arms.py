@@ -1,6 +1,6 @@
-"""Arbitrary arms (rmfc_codegen/arms.py): defaults, validation, the grid's refusal, closed-loop
-convergence for n = 1, n = 3 and the paper arm with per-joint rules, the 6-DOF example, and
-`rmfc generate` / `rmfc simulate` (TOML and URDF)."""
+"""Arbitrary arms (rmfc_codegen/design, experiments.setup and the runner): defaults,
+validation, the grid's refusal, closed-loop convergence for n = 1, n = 3 and the paper arm
+with per-joint rules, the 6-DOF example, and `rmfc generate` / `rmfc simulate` (TOML and URDF)."""
 
 from __future__ import annotations
 
@@ -14,9 +14,11 @@ import pytest
 
 import derive
 from derive.urdf import arm_to_urdf
-from rmfc_codegen import arms, build, simulate
+from rmfc_codegen import build, design, simulate
 from rmfc_codegen.cli import main
 from rmfc_codegen.config import paper_config
+from rmfc_codegen.experiments import metrics, presets, runner
+from rmfc_codegen.experiments import setup as arm_setup
 
 ROOT = Path(__file__).resolve().parents[1]
 PENDULUM = """name = "pendulum"
@@ -44,7 +46,7 @@ def pendulum_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def converges(traj: simulate.Trajectory) -> bool:
-    first, last = arms.convergence(traj)
+    first, last = metrics.convergence(traj)
     return bool(np.all(last < 0.5 * first))
 
 
@@ -52,32 +54,32 @@ def converges(traj: simulate.Trajectory) -> bool:
 
 
 def test_joint_ranges_defaults_and_limits() -> None:
-    r = arms.joint_ranges(("revolute", "prismatic", "revolute"), [None, None, (-1.0, 2.0)])
-    assert r == (arms.DEFAULT_REVOLUTE_RANGE, arms.DEFAULT_PRISMATIC_RANGE, (-1.0, 2.0))
-    with pytest.raises(arms.ArmSetupError, match="joint 1: limits"):
-        arms.joint_ranges(("revolute",), [(1.0, -1.0)])
+    r = design.joint_ranges(("revolute", "prismatic", "revolute"), [None, None, (-1.0, 2.0)])
+    assert r == (design.DEFAULT_REVOLUTE_RANGE, design.DEFAULT_PRISMATIC_RANGE, (-1.0, 2.0))
+    with pytest.raises(design.ArmSetupError, match="joint 1: limits"):
+        design.joint_ranges(("revolute",), [(1.0, -1.0)])
 
 
 def test_default_reference_fits_the_ranges() -> None:
     ranges = ((-0.5, 0.5), (-math.pi, math.pi), (-0.1, 0.2))
-    ref = arms.default_reference(ranges, ("revolute", "revolute", "prismatic"))
+    ref = design.default_reference(ranges, ("revolute", "revolute", "prismatic"))
     assert all(v < 0 for v in ref.l1 + ref.l2)
-    path = arms.reference_path(ref)
-    arms.check_reference(path, ranges)  # no error: inside every range
+    path = design.reference_path(ref)
+    design.check_reference(path, ranges)  # no error: inside every range
     swing = np.abs(path.qM[len(path.t) // 2:]).max(axis=0)  # steady state
-    assert swing[1] == pytest.approx(arms.MAX_EXCURSION, rel=0.05)
-    assert swing[0] == pytest.approx(arms.REFERENCE_FRACTION * 0.5, rel=0.05)
+    assert swing[1] == pytest.approx(design.MAX_EXCURSION, rel=0.05)
+    assert swing[0] == pytest.approx(design.REFERENCE_FRACTION * 0.5, rel=0.05)
     assert swing[2] < 0.1
     # A prismatic joint with a huge range (URDF limits of +-1e6 m) still gets a short stroke.
-    big = arms.reference_path(arms.default_reference(((-1e6, 1e6),), ("prismatic",)))
-    assert np.abs(big.qM).max() <= 1.2 * arms.MAX_STROKE
+    big = design.reference_path(design.default_reference(((-1e6, 1e6),), ("prismatic",)))
+    assert np.abs(big.qM).max() <= 1.2 * design.MAX_STROKE
 
 
 def test_reference_file_overrides_and_errors(tmp_path: Path) -> None:
-    base = arms.default_reference(((-3.0, 3.0),) * 2, ("revolute",) * 2)
+    base = design.default_reference(((-3.0, 3.0),) * 2, ("revolute",) * 2)
     good = tmp_path / "ref.toml"
     good.write_text("amplitude = 2.0\nl1 = [-2.0, -9.0]\n")
-    ref = arms.read_reference_file(good, base)
+    ref = design.read_reference_file(good, base)
     assert ref.amplitude == (2.0, 2.0) and ref.l1 == (-2.0, -9.0) and ref.l2 == base.l2
     cases = {
         "l2 = [-1.0, 0.5]\n": 'field "l2"[1] = 0.5 must be < 0',
@@ -90,21 +92,21 @@ def test_reference_file_overrides_and_errors(tmp_path: Path) -> None:
     for text, message in cases.items():
         bad = tmp_path / "bad.toml"
         bad.write_text(text)
-        with pytest.raises(arms.ArmSetupError) as info:
-            arms.read_reference_file(bad, base)
+        with pytest.raises(design.ArmSetupError) as info:
+            design.read_reference_file(bad, base)
         assert message in str(info.value) and str(bad) in str(info.value)
 
 
 def test_reference_leaving_the_range_is_refused() -> None:
-    ref = arms.default_reference(((-1.0, 1.0),), ("revolute",))
-    path = arms.reference_path(replace(ref, amplitude=(40.0,)))
-    with pytest.raises(arms.ArmSetupError, match=r"joint 1's reference q_M sweeps .* outside "
+    ref = design.default_reference(((-1.0, 1.0),), ("revolute",))
+    path = design.reference_path(replace(ref, amplitude=(40.0,)))
+    with pytest.raises(design.ArmSetupError, match=r"joint 1's reference q_M sweeps .* outside "
                                                  r"its range \[-1, 1\]"):
-        arms.check_reference(path, ((-1.0, 1.0),))
+        design.check_reference(path, ((-1.0, 1.0),))
 
 
 def test_labels_cross_at_one_half() -> None:
-    lab = arms.spread_labels(2.0, 5)
+    lab = design.spread_labels(2.0, 5)
     m = np.asarray(lab.centres)
     assert m[0] == -2.0 and m[-1] == 2.0
     mid = (m[0] + m[1]) / 2
@@ -112,12 +114,12 @@ def test_labels_cross_at_one_half() -> None:
 
 
 def test_full_grid_beyond_three_joints_is_refused() -> None:
-    with pytest.raises(arms.ArmSetupError) as info:
-        arms.check_rule_base("grid", 6, 5)
+    with pytest.raises(design.ArmSetupError) as info:
+        design.check_rule_base("grid", 6, 5)
     text = str(info.value)
     assert "N = K^(2n) = 244,140,625" in text and "--rule-base per-joint" in text
-    arms.check_rule_base("grid", 3, 5)  # 15 625 rules: allowed
-    assert arms.rules_per_joint("per-joint", 6, 5) == 25
+    design.check_rule_base("grid", 3, 5)  # 15 625 rules: allowed
+    assert design.rules_per_joint("per-joint", 6, 5) == 25
 
 
 def test_open_parameter_recipe_reproduces_the_spec_values_for_the_paper_arm() -> None:
@@ -125,9 +127,9 @@ def test_open_parameter_recipe_reproduces_the_spec_values_for_the_paper_arm() ->
     # vartheta0 ~ (8, 20), d0 ~ (1.0, 0.3). The recipe computes them from the nominal model.
     config = paper_config()
     nominal = derive.derive_dynamics(derive.paper_arm(nominal=True))
-    path = arms.reference_path(config.reference)
-    facts = arms.path_facts(nominal, path, config.disturbance)
-    ad = arms.default_adaptation(config, path, facts, config.noise)
+    path = design.reference_path(config.reference)
+    facts = design.path_facts(nominal, path, config.disturbance)
+    ad = design.default_adaptation(config, path, facts, config.noise)
     assert np.allclose(ad.omega_max, (0.1, 0.4), rtol=0.15)
     assert np.allclose(ad.vartheta0, (8.0, 20.0), rtol=0.1)
     assert np.allclose(ad.d0, (1.0, 0.3), rtol=0.05)
@@ -137,33 +139,33 @@ def test_open_parameter_recipe_reproduces_the_spec_values_for_the_paper_arm() ->
 # --- closed-loop convergence --------------------------------------------------------------
 
 
-def _run(setup: arms.ArmSetup, horizon: float, theta0: str = "nominal") -> simulate.Trajectory:
-    result = arms.simulate_arm(setup, horizon=horizon, backend=backend(), theta0=theta0,
-                               offset=0.3)
+def _run(setup: arm_setup.ArmSetup, horizon: float, theta0: str = "nominal") -> simulate.Trajectory:
+    result = runner.run(presets.arm_experiment(setup, horizon=horizon, backend=backend(),
+                                               theta0=theta0, offset=0.3))
     assert result.summary["finite"]
     assert result.summary["theta_in_box"], result.trajectory.box_violation_max
     return result.trajectory
 
 
 def test_single_joint_converges(pendulum_file: Path) -> None:
-    setup = arms.setup_arm(pendulum_file, labels=3)
+    setup = arm_setup.setup_arm(pendulum_file, labels=3)
     assert setup.config.n == 1 and setup.config.rule_base == "per-joint"
     assert converges(_run(setup, 4.0))
 
 
 def test_planar_three_link_per_joint_converges() -> None:
-    setup = arms.setup_arm(derive.arm.ARMS_DIR / "planar_3link.toml", labels=3)
+    setup = arm_setup.setup_arm(derive.arm.ARMS_DIR / "planar_3link.toml", labels=3)
     traj = _run(setup, 4.0)
     assert converges(traj)
 
 
 def test_paper_arm_per_joint_converges() -> None:
-    config = arms.paper_arm_config("per-joint")
+    config = design.paper_arm_config("per-joint")
     real = derive.derive_dynamics(derive.paper_arm())
     cl = build.build_closed_loop(config, real)
-    theta0 = arms.random_theta0(config, seed=0)
+    theta0 = design.random_theta0_in_box(config, seed=0)
     x0 = build.initial_state(cl, theta0, q0=np.asarray(config.reference.q0) + 0.3)
-    step = arms.default_step(config, arms.reference_path(config.reference))
+    step = design.default_step(config, design.reference_path(config.reference))
     traj = simulate.simulate(cl, x0, 6.0, step, theta0=theta0, backend=backend(),
                              output_every=8, progress=False)
     assert traj.box_violation_max <= config.adaptation.eps_theta

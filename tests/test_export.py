@@ -15,16 +15,23 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 
 import derive
 from rmfc_codegen import export
 from rmfc_codegen.build import build_controller
-from rmfc_codegen.cli import UserError, main
-from rmfc_codegen.export import ExportOptions
+from rmfc_codegen.cli import main
+from rmfc_codegen.errors import ExportOptionsError
+from rmfc_codegen.experiments.sampled_loop import (
+    casadi_run,
+    plant_integrator,
+    reference_trajectory,
+    run,
+)
+from rmfc_codegen.export import ExportOptions, HostController
 from rmfc_codegen.initialise import random_theta0
-from rmfc_codegen.sampled import HostController, casadi_run, plant_integrator, run
 
 PREFIX = "rmfc_paper"
 # The repository's generated/ (not the installed package's location: CI installs a copy).
@@ -110,7 +117,7 @@ def host(packages, precision: str) -> HostController:
     "prefix", ["", "1abc", "a-b", "../x", "a b", "_x", "int", "sin", "sinf", "é", "x" * 32, 3]
 )
 def test_prefix_must_be_a_safe_c_identifier(prefix):
-    with pytest.raises(UserError, match="--prefix"):
+    with pytest.raises(ExportOptionsError, match="--prefix"):
         export.validate_prefix(prefix)
 
 
@@ -130,7 +137,7 @@ def test_prefix_accepts_identifiers():
     ],
 )
 def test_bad_options_name_the_option(changes, option):
-    with pytest.raises(UserError, match=option):
+    with pytest.raises(ExportOptionsError, match=option):
         export.validate_options(ExportOptions(**changes))
 
 
@@ -213,7 +220,7 @@ def test_package_is_self_contained(packages):
                 words = {t.text for t in item.tokens if t.kind == "id"}
                 if "typedef" not in words:
                     assert "const" in words, f"mutable file-scope object {item.name}"
-        assert "rmfc-codegen 0.1.0" in hdr and f"CasADi {export.ca.__version__}" in hdr
+        assert "rmfc-codegen 0.1.0" in hdr and f"CasADi {ca.__version__}" in hdr
         assert re.search(r'_CONFIG_SHA256 "[0-9a-f]{64}"', hdr)
 
 
@@ -262,7 +269,7 @@ def test_cppcheck_is_clean(package_dir):
     cppcheck = need("cppcheck")
     # --inline-suppr: the only suppressions are the variableScope marks on CasADi's runtime
     # helpers (C89-style loop counters; a style hint, kept as CasADi writes them), see
-    # export._annotate_helper. Everything else of warning/style/performance/portability counts.
+    # export.ctext.annotate_helper. Everything else of warning/style/performance/portability counts.
     sh(
         cppcheck,
         "--std=c99",
@@ -518,8 +525,6 @@ def test_closed_loop_float_matches_casadi(packages, paper, casadi_reference):
     within 15 % of the double loop's per joint; measured 0.1 % and 3.6 %), and a max
     deviation of 0.2 rad over 20 s (measured 0.073).
     """
-    from rmfc_codegen.sampled import reference_trajectory
-
     _, controller, _, plant, x0 = paper
     ctl = host(packages, "float")
     got = run(plant, ctl.as_step_fn(), x0, len(casadi_reference.tau), TS)
@@ -582,9 +587,10 @@ def test_sampled_cli_runs_both_controllers(tmp_path, capsys):
     arm = Path(derive.__path__[0]) / "arms" / "paper_2link.toml"
     outs = {}
     for controller in ("exported", "casadi"):
-        csv = tmp_path / f"{controller}.csv"
+        out = tmp_path / controller
         args = ["sampled", str(arm), "--horizon", "0.2", "--controller", controller]
-        assert main([*args, "--out", str(csv)]) == 0
+        assert main([*args, "--out", str(out)]) == 0
+        csv = out / "results.csv"
         outs[controller] = np.loadtxt(csv, delimiter=",", skiprows=1)
     assert outs["exported"].shape == (201, 10)
     np.testing.assert_allclose(outs["exported"][:, 1:7], outs["casadi"][:, 1:7], atol=1e-12)
@@ -593,9 +599,7 @@ def test_sampled_cli_runs_both_controllers(tmp_path, capsys):
 
 
 def test_reference_trajectory_is_the_controllers_own(packages, paper):
-    """sampled.reference_trajectory reproduces the qM the exported controller carries."""
-    from rmfc_codegen.sampled import reference_trajectory
-
+    """sampled_loop.reference_trajectory reproduces the qM the exported controller carries."""
     _, controller, _, _, _ = paper
     ctl = host(packages, "double")
     for k in range(50):

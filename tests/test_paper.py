@@ -10,8 +10,10 @@ import json
 import numpy as np
 import pytest
 
-from rmfc_codegen import reproduce as rp
+import derive
+from rmfc_codegen import build, simulate
 from rmfc_codegen.cli import main
+from rmfc_codegen.experiments import metrics, presets, runner, writer
 
 TEST_STEP = 6.25e-5  # 1/16 ms: a quarter of the default's cost; docs/open-parameters.md
 
@@ -19,13 +21,14 @@ TEST_STEP = 6.25e-5  # 1/16 ms: a quarter of the default's cost; docs/open-param
 @pytest.fixture(scope="module")
 def paper_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
-    summaries = rp.reproduce(out, step=TEST_STEP, progress=False)
-    return out, {s["scenario"]: s for s in summaries}
+    results = runner.run_all(presets.paper_experiments(step=TEST_STEP))
+    writer.write_results(out, results, presets.describe(results[0].experiment))
+    return out, {r.summary["scenario"]: r.summary for r in results}
 
 
 def test_all_scenarios_track_after_10_s(paper_run):
     _, by_name = paper_run
-    assert set(by_name) == set(rp.SCENARIOS)
+    assert set(by_name) == set(presets.SCENARIOS)
     for name, s in by_name.items():
         assert all(v < 0.1 for v in s["rms"]["10-20"]), (name, s["rms"])
         assert s["theta_in_box"], name
@@ -43,7 +46,7 @@ def test_nominal_model_converges_faster(paper_run, kind):
 def test_summary_json_schema(paper_run):
     out, _ = paper_run
     data = json.loads((out / "summary.json").read_text())
-    assert [d["scenario"] for d in data] == list(rp.SCENARIOS)
+    assert [d["scenario"] for d in data] == list(presets.SCENARIOS)
     for d in data:
         assert set(d) == {"scenario", "rms", "max_abs", "max_tau", "min_ghat", "theta_in_box"}
         for key in ("rms", "max_abs"):
@@ -59,7 +62,7 @@ def test_summary_json_schema(paper_run):
 
 def test_results_and_figures_written(paper_run):
     out, _ = paper_run
-    for name in rp.SCENARIOS:
+    for name in presets.SCENARIOS:
         with np.load(out / name / "results.npz") as z:
             for key in ("t", "q", "qd", "qM", "qdM", "tau", "vartheta", "theta0", "theta_final"):
                 assert key in z.files
@@ -73,7 +76,7 @@ def test_results_and_figures_written(paper_run):
 
 def test_same_seed_same_arrays_other_seed_differs():
     def run(seed):
-        r = rp.run_scenarios(["nominal-noise"], horizon=0.25, seed=seed)[0]
+        r = runner.run(presets.paper_experiments(("nominal-noise",), horizon=0.25, seed=seed)[0])
         return r.trajectory, r.theta0
 
     (a, th_a), (b, th_b), (c, th_c) = run(3), run(3), run(4)
@@ -92,21 +95,20 @@ def test_cli_rejects_bad_input(capsys):
 def test_window_stats_on_a_known_signal():
     t = np.linspace(0.0, 20.0, 20001)
     err = np.stack([np.where(t < 2, 3.0, 1.0), np.where(t >= 10, -2.0, 0.0)], axis=1)
-    rms, peak = rp.window_stats(t, err)
+    rms, peak = metrics.window_stats(t, err)
     assert rms["0-2"] == [3.0, 0.0] and rms["2-10"] == [1.0, 0.0]
     assert rms["10-20"] == [1.0, 2.0] and peak["10-20"] == [1.0, 2.0]
-    short = rp.window_stats(t[:2001], err[:2001])[0]  # a 2 s run never gets into 2-10 s
+    short = metrics.window_stats(t[:2001], err[:2001])[0]  # a 2 s run never gets into 2-10 s
     assert short["2-10"] is None and short["10-20"] is None
 
 
 def _one_ulp_growth(step: float, horizon: float) -> float:
     """max |q difference| over `horizon` between the random-clean run from x0 and from x0
     with q1 moved by one ulp (driver backend)."""
-    from rmfc_codegen import build, simulate
-
-    config = rp.paper_config()
-    real, _, _ = rp.paper_models()
-    theta0, _ = rp.scenario_theta0(config, "random-clean", 0, None)
+    experiment = presets.paper_experiments(("random-clean",))[0]
+    config = experiment.config
+    real = derive.derive_dynamics(experiment.plant)
+    theta0, _ = runner.initial_theta(experiment, None)
     cl = build.build_closed_loop(config, real)
     x0 = np.asarray(build.initial_state(cl, theta0), dtype=float)
     x1 = x0.copy()
@@ -120,5 +122,5 @@ def test_default_step_keeps_rk4_from_amplifying_rounding():
     """At the default step, one ulp in q1(0) stays at rounding level over 2 s of the
     benchmark's scenario; at twice the step RK4 leaves its stability region in the tanh
     layer (near t = 1.3 s) and the ulp grows by more than seven orders of magnitude."""
-    assert _one_ulp_growth(rp.DEFAULT_STEP, 2.0) < 1e-12
-    assert _one_ulp_growth(2 * rp.DEFAULT_STEP, 2.0) > 1e-9
+    assert _one_ulp_growth(presets.DEFAULT_STEP, 2.0) < 1e-12
+    assert _one_ulp_growth(2 * presets.DEFAULT_STEP, 2.0) > 1e-9

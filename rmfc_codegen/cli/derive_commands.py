@@ -1,8 +1,4 @@
-"""The derive stage's subcommands of `rmfc`: ``rmfc check`` and ``rmfc derive``.
-
-`rmfc_codegen.cli` calls `add_commands`; problems with the user's input are raised as the
-CLI's UserError (printed, exit 2), never as a traceback.
-"""
+"""`rmfc check` and `rmfc derive`: the derive stage on the command line."""
 
 from __future__ import annotations
 
@@ -11,22 +7,21 @@ import sys
 import time
 from pathlib import Path
 
-from .arm import Arm, ArmError, arm_path, check_file, shipped_arms
-from .dynamics import derive_dynamics
-from .model import to_latex
-from .urdf import load_any, load_urdf
+import derive
+from derive.model import to_latex
+from rmfc_codegen.errors import UserError
 
 
-def add_commands(sub: argparse._SubParsersAction, user_error: type[Exception]) -> None:
+def add_commands(sub: argparse._SubParsersAction) -> None:
     """Register ``check`` and ``derive`` on the `rmfc` subparsers."""
-    shipped = ", ".join(shipped_arms())
+    shipped = ", ".join(derive.shipped_arms())
 
     check = sub.add_parser(
         "check", help="validate arm description files",
         description="Report every problem of each arm file at once (exit 2 if any). "
                     f"ARM is a TOML or URDF file or a shipped arm name ({shipped}).")
     check.add_argument("arms", nargs="+", metavar="ARM")
-    check.set_defaults(func=lambda args: _check(args))
+    check.set_defaults(func=check_command)
 
     der = sub.add_parser(
         "derive", help="derive an arm's dynamics, print a summary, write LaTeX / Python",
@@ -41,13 +36,14 @@ def add_commands(sub: argparse._SubParsersAction, user_error: type[Exception]) -
     der.add_argument("--cache-dir", metavar="DIR",
                      help="cache directory (default $RMFC_CACHE_DIR/derive or "
                           "~/.cache/rmfc-codegen/derive)")
-    der.set_defaults(func=lambda args: _derive(args, user_error))
+    der.set_defaults(func=derive_command)
 
 
-def _check(args: argparse.Namespace) -> int:
+def check_command(args: argparse.Namespace) -> int:
+    """Every problem of every arm file; exit 2 if any file has one."""
     bad = 0
     for spec in args.arms:
-        path = arm_path(spec)
+        path = derive.arm_path(spec)
         problems = _problems(path)
         if problems:
             bad += 1
@@ -56,7 +52,7 @@ def _check(args: argparse.Namespace) -> int:
             for p in problems:
                 print(f"  {p}", file=sys.stderr)
         else:
-            arm = load_any(path)
+            arm = derive.load_any(path)
             print(f"{path}: ok ({arm.kind}, n = {arm.n}, joints {', '.join(arm.joint_types)})")
     return 2 if bad else 0
 
@@ -64,28 +60,29 @@ def _check(args: argparse.Namespace) -> int:
 def _problems(path: Path) -> list[str]:
     """Every problem of a TOML arm file; a URDF's loader stops at its first problem."""
     if path.suffix.lower() != ".urdf":
-        return check_file(path)
+        return derive.check_file(path)
     try:
-        load_urdf(path)
-    except ArmError as exc:
+        derive.load_urdf(path)
+    except derive.ArmError as exc:
         return [str(exc)]
     return []
 
 
-def _write(path: str, text: str, user_error: type[Exception], what: str) -> None:
+def _write(path: str, text: str, what: str) -> None:
     try:
         Path(path).write_text(text, encoding="utf-8")
     except OSError as exc:
-        raise user_error(f"--{what} {path}: cannot write ({exc.strerror})") from None
+        raise UserError(f"--{what} {path}: cannot write ({exc.strerror})") from None
 
 
-def _derive(args: argparse.Namespace, user_error: type[Exception]) -> int:
+def derive_command(args: argparse.Namespace) -> int:
+    """Derive, print sizes and times, write the LaTeX / Python files asked for."""
     try:
-        arm: Arm = load_any(arm_path(args.arm))
-    except ArmError as exc:
-        raise user_error(str(exc)) from None
+        arm = derive.load_any(derive.arm_path(args.arm))
+    except derive.ArmError as exc:
+        raise UserError(str(exc)) from None
     start = time.perf_counter()
-    dyn = derive_dynamics(arm, cache=not args.no_cache, cache_dir=args.cache_dir)
+    dyn = derive.derive_dynamics(arm, cache=not args.no_cache, cache_dir=args.cache_dir)
     total = time.perf_counter() - start
     s = dyn.stats
     title = arm.name or Path(args.arm).stem
@@ -99,9 +96,9 @@ def _derive(args: argparse.Namespace, user_error: type[Exception]) -> int:
     if s.cache_path:
         print(f"  cache: {s.cache_path}")
     if args.latex:
-        _write(args.latex, to_latex(dyn.model, title), user_error, "latex")
+        _write(args.latex, to_latex(dyn.model, title), "latex")
         print(f"  wrote LaTeX to {args.latex}")
     if args.python:
-        _write(args.python, dyn.python_source, user_error, "python")
+        _write(args.python, dyn.python_source, "python")
         print(f"  wrote Python to {args.python}")
     return 0

@@ -1,0 +1,198 @@
+"""The reference model of an arbitrary arm (eq. 3), chosen from its joint ranges.
+
+The paper fixes its reference model for one two-link arm; for any other arm each joint gets
+qdd_M = l1 q_M + l2 qd_M + V sin(w t + phase), l1 = -w0^2, l2 = -2 zeta w0 (stable), V chosen
+so that the steady-state excursion of q_M is REFERENCE_FRACTION of the joint's half range
+(at most MAX_EXCURSION rad for a revolute joint, MAX_STROKE m for a prismatic one). A small
+TOML file overrides any field (`read_reference_file`). `reference_path` samples it for the
+defaults of `design.defaults`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rmfc_codegen.config import ReferenceModel
+from rmfc_codegen.errors import ArmSetupError
+
+DEFAULT_REVOLUTE_RANGE = (-math.pi, math.pi)  # rad, when the arm file gives no limits
+DEFAULT_PRISMATIC_RANGE = (-0.25, 0.25)  # m
+REFERENCE_FRACTION = 0.35  # steady-state excursion of q_M / half range of the joint
+MAX_EXCURSION = 0.6  # rad: a revolute reference swings at most this far (paper: ~0.55)
+MAX_STROKE = 0.1  # m: a prismatic reference swings at most this far
+W0 = 2.0  # rad/s, natural frequency of the reference model (paper joint 2)
+ZETA = 0.5  # damping ratio (paper: 0.5 on both joints)
+# Frequencies and phases of v cycle like the paper's (0.8 pi, pi; sin, cos) so that
+# neighbouring joints are not in step.
+FREQUENCIES = (0.8 * math.pi, math.pi, 0.6 * math.pi)
+PHASES = (0.0, 0.5 * math.pi)
+PATH_HORIZON = 20.0  # s of reference path the defaults look at (the paper's horizon)
+PATH_STEP = 0.01  # s between path samples
+
+
+# --- joint ranges --------------------------------------------------------------------------
+
+
+def joint_ranges(
+    joint_types: Sequence[str], limits: Sequence[tuple[float, float] | None] | None = None
+) -> tuple[tuple[float, float], ...]:
+    """(lower, upper) per joint: the URDF limits where given, else the defaults
+    (revolute +-pi, prismatic +-0.25 m)."""
+    out = []
+    for i, kind in enumerate(joint_types):
+        given = limits[i] if limits is not None and i < len(limits) else None
+        if given is not None:
+            lo, hi = float(given[0]), float(given[1])
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ArmSetupError(f"joint {i + 1}: limits [{lo}, {hi}] must be finite, "
+                                    "lower < upper")
+            out.append((lo, hi))
+        else:
+            out.append(DEFAULT_PRISMATIC_RANGE if kind == "prismatic" else DEFAULT_REVOLUTE_RANGE)
+    return tuple(out)
+
+
+# --- reference model -----------------------------------------------------------------------
+
+
+def steady_gain(l1: float, l2: float, w: float) -> float:
+    """|q_M / v| of qdd = l1 q + l2 qd + v at frequency w (steady state)."""
+    return 1.0 / math.hypot(-l1 - w * w, l2 * w)
+
+
+def default_reference(
+    ranges: Sequence[tuple[float, float]], joint_types: Sequence[str]
+) -> ReferenceModel:
+    """Per joint: a stable second-order model (w0 = 2 rad/s, zeta = 0.5) driven by a sine
+    whose steady-state excursion of q_M is REFERENCE_FRACTION of the half range (at most
+    MAX_EXCURSION rad, or MAX_STROKE m for a prismatic joint), about 0; start at rest at 0.
+
+    v has no constant term (spec Section 2), so q_M swings about 0: a joint whose range does
+    not contain 0 gets the largest excursion that fits, and `check_reference` says so."""
+    n = len(ranges)
+    l1, l2 = -W0 * W0, -2.0 * ZETA * W0
+    amp, freq, phase = [], [], []
+    for i, ((lo, hi), kind) in enumerate(zip(ranges, joint_types, strict=True)):
+        w = FREQUENCIES[i % len(FREQUENCIES)]
+        excursion = REFERENCE_FRACTION * (hi - lo) / 2
+        if lo < 0 < hi:  # keep the swing about 0 inside the range
+            excursion = min(excursion, 0.9 * -lo, 0.9 * hi)
+        excursion = min(excursion, MAX_EXCURSION if kind == "revolute" else MAX_STROKE)
+        amp.append(excursion / steady_gain(l1, l2, w))
+        freq.append(w)
+        phase.append(PHASES[i % len(PHASES)])
+    return ReferenceModel(
+        l1=(l1,) * n, l2=(l2,) * n, amplitude=tuple(amp), frequency=tuple(freq),
+        phase=tuple(phase), q0=(0.0,) * n, qd0=(0.0,) * n,
+    )
+
+
+_REFERENCE_FIELDS = tuple(f.name for f in fields(ReferenceModel))
+
+
+def reference_overrides(data: Mapping[str, Any], base: ReferenceModel, source: str
+                        ) -> ReferenceModel:
+    """`base` with the fields of a reference TOML mapping replaced. Each field is a list of
+    n numbers, or one number for every joint. Raises ArmSetupError naming the field."""
+    n = len(base.l1)
+    changes: dict[str, tuple[float, ...]] = {}
+    for key, value in data.items():
+        if key not in _REFERENCE_FIELDS:
+            raise ArmSetupError(f'{source}: unknown field "{key}" (allowed: '
+                                f"{', '.join(_REFERENCE_FIELDS)})")
+        values = [value] * n if _is_number(value) else value
+        if not isinstance(values, list) or len(values) != n:
+            raise ArmSetupError(f'{source}: field "{key}" must be a number or a list of '
+                                f"n = {n} numbers (one per joint), got {value!r}")
+        for k, v in enumerate(values):
+            if not _is_number(v) or not math.isfinite(v):
+                raise ArmSetupError(f'{source}: field "{key}"[{k}] must be a finite number, '
+                                    f"got {v!r}")
+        changes[key] = tuple(float(v) for v in values)
+    ref = replace(base, **changes)
+    for key in ("l1", "l2"):
+        for k, v in enumerate(getattr(ref, key)):
+            if not v < 0:
+                raise ArmSetupError(f'{source}: field "{key}"[{k}] = {v!r} must be < 0 '
+                                    "(the reference model must be stable)")
+    for k, v in enumerate(ref.frequency):
+        if v < 0:
+            raise ArmSetupError(f'{source}: field "frequency"[{k}] = {v!r} must be >= 0')
+    return ref
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def read_reference_file(path: str | Path, base: ReferenceModel) -> ReferenceModel:
+    """A reference TOML file (top-level fields of `ReferenceModel`) applied to `base`."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise ArmSetupError(f"{path}: file not found") from None
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ArmSetupError(f"{path}: not a readable TOML file: {exc}") from None
+    data = data.get("reference", data) if isinstance(data.get("reference"), dict) else data
+    return reference_overrides(data, base, str(path))
+
+
+@dataclass(frozen=True)
+class ReferencePath:
+    """Samples of the reference trajectory: t (K), qM, qdM, qddM (K x n)."""
+
+    t: np.ndarray
+    qM: np.ndarray  # noqa: N815 - paper name
+    qdM: np.ndarray  # noqa: N815
+    qddM: np.ndarray  # noqa: N815
+
+
+def reference_path(ref: ReferenceModel, horizon: float = PATH_HORIZON,
+                   step: float = PATH_STEP) -> ReferencePath:
+    """The reference model sampled every `step` s, integrated by classical RK4 at a tenth
+    of it (the model is linear and smooth: 1 ms substeps are exact to ~1e-10 here)."""
+    l1, l2 = np.asarray(ref.l1), np.asarray(ref.l2)
+    amp, w, ph = np.asarray(ref.amplitude), np.asarray(ref.frequency), np.asarray(ref.phase)
+
+    def accel(t: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        return l1 * q + l2 * qd + amp * np.sin(w * t + ph)
+
+    count = int(round(horizon / step)) + 1
+    q, qd = np.asarray(ref.q0, float).copy(), np.asarray(ref.qd0, float).copy()
+    h, sub = step / 10, 10
+    qs, qds, qdds = [], [], []
+    for k in range(count):
+        t = k * step
+        qs.append(q.copy())
+        qds.append(qd.copy())
+        qdds.append(accel(t, q, qd))
+        for m in range(sub):
+            tt = t + m * h
+            k1q, k1v = qd, accel(tt, q, qd)
+            k2q, k2v = qd + h / 2 * k1v, accel(tt + h / 2, q + h / 2 * k1q, qd + h / 2 * k1v)
+            k3q, k3v = qd + h / 2 * k2v, accel(tt + h / 2, q + h / 2 * k2q, qd + h / 2 * k2v)
+            k4q, k4v = qd + h * k3v, accel(tt + h, q + h * k3q, qd + h * k3v)
+            q = q + h / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
+            qd = qd + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    return ReferencePath(np.arange(count) * step, np.array(qs), np.array(qds), np.array(qdds))
+
+
+def check_reference(path: ReferencePath, ranges: Sequence[tuple[float, float]],
+                    source: str = "reference") -> None:
+    """The reference must stay inside the joint ranges: ArmSetupError naming the joint."""
+    for i, (lo, hi) in enumerate(ranges):
+        low, high = float(path.qM[:, i].min()), float(path.qM[:, i].max())
+        if low < lo or high > hi:
+            raise ArmSetupError(
+                f"{source}: joint {i + 1}'s reference q_M sweeps [{low:.4g}, {high:.4g}], "
+                f"outside its range [{lo:.4g}, {hi:.4g}]: lower reference.amplitude[{i}] "
+                "or change q0 (q_M swings about 0)")

@@ -1,0 +1,98 @@
+"""The options of an export and their bounds: `ExportOptions`, the constants of the
+command line (default sample time, prefix, seed, precisions, theta0 sources), the status
+codes of the generated API, and the names a C prefix may not take.
+
+Owns no equation: only the user's input. Every bound that is broken raises
+`rmfc_codegen.errors.ExportOptionsError` naming the option (`--prefix`, `--precision`, ...).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from rmfc_codegen.config import RULE_BASES
+from rmfc_codegen.errors import ExportOptionsError
+
+DEFAULT_SAMPLE_TIME = 1e-3  # s: the paper's integration step and noise period
+DEFAULT_PREFIX = "rmfc"
+DEFAULT_SEED = 0  # seed of the random theta0 embedded in the package
+PRECISIONS = ("double", "float")
+THETA0_SOURCES = ("random", "nominal")  # paper Section V / Remark 4 (spec Section 6)
+MAX_PREFIX_LENGTH = 31  # C99 guarantees 31 significant characters of external identifiers
+
+# Status codes of NAME_init / NAME_step (documented in the generated README and header).
+STATUS_CODES = (
+    ("OK", 0, "success: tau_out holds the torque, the state advanced by one period"),
+    ("ERR_INPUT", 1, "a measurement, the time or an initial value is NaN or infinite"),
+    ("ERR_NONFINITE", 2, "the step would make tau or a controller state entry non-finite"),
+    ("ERR_ARGUMENT", 3, "a NULL pointer, or a zeroed state never passed to NAME_init"),
+)
+
+# C99 keywords: a prefix may not be one of them (nor a <math.h> name, below).
+C_KEYWORDS = frozenset(
+    "auto break case char const continue default do double else enum extern float for goto "
+    "if inline int long register restrict return short signed sizeof static struct switch "
+    "typedef union unsigned void volatile while _Bool _Complex _Imaginary".split()
+)
+
+# Math functions of <math.h> with a float version `NAMEf`; CasADi emits the double ones.
+DOUBLE_MATH = frozenset(
+    "acos acosh asin asinh atan atan2 atanh cbrt ceil copysign cos cosh erf erfc exp exp2 "
+    "expm1 fabs fdim floor fma fmax fmin fmod hypot ldexp lgamma log log10 log1p log2 pow "
+    "remainder round sin sinh sqrt tan tanh tgamma trunc".split()
+)
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """Everything besides the arm that determines the exported bytes."""
+
+    prefix: str = DEFAULT_PREFIX
+    precision: str = "double"
+    sample_time: float = DEFAULT_SAMPLE_TIME
+    rule_base: str = "grid"
+    seed: int = DEFAULT_SEED
+    theta0: str = "random"  # "nominal": least-squares fit to the arm file's own model
+
+    @property
+    def theta0_text(self) -> str:
+        """How theta0 was made, for the generated comments."""
+        if self.theta0 == "nominal":
+            return f"fitted to the arm's model (Remark 4), prior seed {self.seed}"
+        return f"random, seed {self.seed} (paper Section V), clipped into the box"
+
+
+def validate_prefix(prefix: object) -> str:
+    """Return `prefix` if it is a safe C identifier: it names C symbols and file names, so
+    only ASCII letters, digits and `_`, starting with a letter (no `_X` / `__` reserved
+    names, no path separators), at most 31 characters, not a keyword or <math.h> name."""
+    if not isinstance(prefix, str) or not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix):
+        raise ExportOptionsError(
+            f"--prefix: {prefix!r} is not a C identifier (an ASCII letter, then letters, "
+            "digits or _)"
+        )
+    if len(prefix) > MAX_PREFIX_LENGTH:
+        raise ExportOptionsError(f"--prefix: {len(prefix)} characters, at most {MAX_PREFIX_LENGTH}")
+    if prefix in C_KEYWORDS or prefix in DOUBLE_MATH or prefix.rstrip("f") in DOUBLE_MATH:
+        raise ExportOptionsError(f"--prefix: {prefix!r} is a reserved C or <math.h> name")
+    if prefix.lower().startswith("casadi"):
+        raise ExportOptionsError(f"--prefix: {prefix!r} would clash with the CasADi kernel's names")
+    return prefix
+
+
+def validate_options(options: ExportOptions) -> ExportOptions:
+    """Check every option against its bound; return them (the error names the option)."""
+    validate_prefix(options.prefix)
+    if options.precision not in PRECISIONS:
+        raise ExportOptionsError(f"--precision: {options.precision!r} is not one of {PRECISIONS}")
+    if options.rule_base not in RULE_BASES:
+        raise ExportOptionsError(f"--rule-base: {options.rule_base!r} is not one of {RULE_BASES}")
+    ts = options.sample_time
+    if isinstance(ts, bool) or not isinstance(ts, float | int) or not 0 < ts <= 1.0:
+        raise ExportOptionsError(f"--sample-time: {ts!r} s must be a number in (0, 1] s")
+    if isinstance(options.seed, bool) or not isinstance(options.seed, int) or options.seed < 0:
+        raise ExportOptionsError(f"--seed: {options.seed!r} must be a non-negative integer")
+    if options.theta0 not in THETA0_SOURCES:
+        raise ExportOptionsError(f"--theta0: {options.theta0!r} is not one of {THETA0_SOURCES}")
+    return options

@@ -1,0 +1,146 @@
+"""From an arm and the options to the files of its package: `export_package`, and
+`export_arm` for an arm named on the command line.
+
+Owns no equation; it chooses the controller and its constants: the configuration
+(`config_for`: the paper's numbers for the paper's arm, else `rmfc_codegen.design`'s
+defaults from the arm's joint ranges and model), theta0 (`make_theta0`: random from the
+seed, paper Section V, or the nominal-model fit of Remark 4), the embedded step
+(`step.embedded_step`, eqs. 3, 15, 24-28) and its reduced kernel (`kernel.casadi_kernel`,
+single precision by `ctext.to_single_precision`), then hands `PackageData` to `files`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from derive import ArmError, arm_path, arm_to_mapping, derive_dynamics, load_any, paper_arm
+from rmfc_codegen.build import build_controller
+from rmfc_codegen.config import RMFCConfig, paper_config
+from rmfc_codegen.design import ArmSetupError, arm_config, joint_ranges
+from rmfc_codegen.errors import ExportOptionsError
+from rmfc_codegen.export.ctext import to_single_precision
+from rmfc_codegen.export.files import PackageData, render_package
+from rmfc_codegen.export.kernel import casadi_kernel
+from rmfc_codegen.export.options import ExportOptions, validate_options
+from rmfc_codegen.export.step import embedded_step, state_size
+from rmfc_codegen.initialise import nominal_theta0, random_theta0
+
+
+def is_paper_arm(arm: object) -> bool:
+    """True for the paper's two-link arm (Table I, real or nominal parameters)."""
+    mine = arm_to_mapping(arm)
+    return any(mine == arm_to_mapping(paper_arm(nominal=nom)) for nom in (False, True))
+
+
+def config_for(arm: object, options: ExportOptions) -> RMFCConfig:
+    """The controller configuration of the export: the paper's numbers for the paper's arm
+    (with the chosen rule base), else the defaults `rmfc_codegen.design` derives from the
+    arm's own joint ranges and model (reference model, labels, open parameters)."""
+    if is_paper_arm(arm):
+        return paper_config(rule_base=options.rule_base)
+    limits = tuple(getattr(link, "range", None) for link in arm.links)
+    try:
+        ranges = joint_ranges(arm.joint_types, limits if any(limits) else None)
+        config, _, _ = arm_config(derive_dynamics(arm), ranges, rule_base=options.rule_base)
+    except (ArmSetupError, ValueError) as exc:
+        raise ExportOptionsError(f"arm: no controller configuration: {exc}") from None
+    return config
+
+
+def make_theta0(arm: object, config: RMFCConfig, options: ExportOptions) -> np.ndarray:
+    """theta0 of the package: random from the seed, or the nominal-model least squares
+    (initialise.nominal_theta0) with the arm file's own dynamics as the nominal model."""
+    if options.theta0 == "random":
+        return random_theta0(config, options.seed)
+    theta0, _ = nominal_theta0(config, derive_dynamics(arm), seed=options.seed)
+    return np.asarray(theta0, dtype=float)
+
+
+def options_digest(arm: object, config: RMFCConfig, options: ExportOptions) -> str:
+    """sha256 of the arm, the configuration and the options (canonical JSON)."""
+    data = {"arm": arm_to_mapping(arm), "config": asdict(config), "options": asdict(options)}
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def export_command(arm_name: str, options: ExportOptions) -> str:
+    """The command line that regenerates the package (the arm's file name, no host path)."""
+    return (
+        f"rmfc export-c {arm_name} --out DIR --precision {options.precision} "
+        f"--sample-time {options.sample_time!r} --prefix {options.prefix} "
+        f"--rule-base {options.rule_base} --seed {options.seed} --theta0 {options.theta0}"
+    )
+
+
+def package_data(arm: object, arm_name: str, options: ExportOptions) -> PackageData:
+    """Build the controller, its sampled step and the reduced CasADi kernel."""
+    validate_options(options)
+    config = config_for(arm, options)
+    controller = build_controller(config)
+    theta0 = make_theta0(arm, config, options)
+    embedded = embedded_step(controller, float(options.sample_time))
+    step = embedded.function
+    code, kernel, sz_w = casadi_kernel(step)
+    if options.precision == "float":
+        code = to_single_precision(code)
+    return PackageData(
+        options=options,
+        n=controller.n,
+        rules=controller.rules,
+        n_theta=controller.n * controller.n_theta,
+        n_z=state_size(controller),
+        sz_arg=int(step.sz_arg()),
+        sz_res=int(step.sz_res()),
+        sz_iw=int(step.sz_iw()),
+        sz_w=sz_w,
+        kernel_code=code,
+        kernel_name=kernel,
+        segments=embedded.segments,
+        theta0=tuple(float(v) for v in theta0),
+        vartheta0=tuple(float(v) for v in config.adaptation.vartheta0),
+        q0=tuple(float(v) for v in config.reference.q0),
+        qd0=tuple(float(v) for v in config.reference.qd0),
+        digest=options_digest(arm, config, options),
+        command=export_command(arm_name, options),
+    )
+
+
+def export_package(arm: object, arm_name: str, options: ExportOptions) -> dict[str, str]:
+    """The exported package of `arm` as file name -> text (deterministic bytes)."""
+    return render_package(package_data(arm, arm_name, options))
+
+
+def write_package(files: dict[str, str], out: Path) -> list[Path]:
+    """Write the files into `out` (created); return their paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, text in sorted(files.items()):
+        path = out / name
+        path.write_bytes(text.encode("utf-8"))
+        paths.append(path)
+    return paths
+
+
+def resolve_arm(arm_spec: str) -> tuple[object, Path]:
+    """(arm, its file) of an ARM argument: a path, or the name of a shipped arm. An
+    ExportOptionsError names a missing file or the arm file's first problem."""
+    path = arm_path(arm_spec)
+    if not path.is_file():
+        raise ExportOptionsError(f"arm: no such file or shipped arm {arm_spec!r}")
+    try:
+        return load_any(path), path
+    except ArmError as exc:
+        raise ExportOptionsError(str(exc)) from None
+
+
+def export_arm(arm_spec: str, options: ExportOptions) -> dict[str, str]:
+    """`rmfc export-c ARM [options]` without the printing: the options checked, the arm
+    resolved (`resolve_arm`), the package as file name -> text (`write_package` writes it)."""
+    validate_options(options)
+    arm, path = resolve_arm(arm_spec)
+    return export_package(arm, path.name, options)

@@ -1,0 +1,276 @@
+"""The controller's step over one sample period: the mathematics the exported C computes.
+
+Once per period Ts the firmware passes the measurement xbar = [qbar; qdbar] and the time t;
+the step returns the torque held over [t, t + Ts) and advances the controller's own state
+z = [qM; qdM; theta; vartheta] (`state_size`) to t + Ts. Measurement and torque held
+(zero-order hold):
+- tau = control(xbar, qM, qdM, theta, vartheta, t) from the start-of-period state (eq. 15);
+- the reference model (eq. 3), which does not depend on the adaptation, by classical RK4
+  (`rk4_reference`);
+- theta and vartheta by forward Euler from the start-of-period values, i.e. with the same
+  firing strengths, s_i and tau that produced the torque (eqs. 24-28 as a discrete-time
+  adaptive law).
+
+Two formulations, the same floating-point operations in the same order (the same bits,
+tests/test_export.py): `sampled_step`, the controller's own Functions composed (the
+reference of the tests and of `rmfc sampled --controller casadi`), and `embedded_step`,
+what the C is generated from, laid out for a small work array. `sampled_step` calls the
+controller's Functions of `rmfc_codegen.build`; `embedded_step` calls the same pure laws
+they are built from (`rmfc_codegen.laws`: `sliding_variable`, `synthesis_input`,
+`control_law`, `dead_zone`, `adaptation_gains`, `parameter_boxes`, `parameter_derivative`,
+`vartheta_rate_raw`, `projection`) and `rmfc_codegen.fuzzy`'s firing strengths; this module
+adds only the layout (chunks, blocks, segments of z_next), no second copy of a law.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from rmfc_codegen import laws
+from rmfc_codegen.fuzzy import firing_strengths, phi_term
+
+
+def state_size(controller: object) -> int:
+    """Entries of z = [qM; qdM; theta; vartheta]: 2n + n(2N+1) + n."""
+    n = controller.n
+    return 3 * n + n * controller.n_theta
+
+
+def sampled_step(controller: object, sample_time: float) -> ca.Function:
+    """step(z, xbar, t, theta0) -> (z_next, tau) over one sample period (module docstring).
+
+    Built from the controller's public Functions (control, adaptation, reference), inlined
+    into one flat MX graph; `cse` merges the firing strengths that control and adaptation
+    both compute. This is the reference step; the exported C comes from `embedded_step`
+    (its work array: 1.5k reals at N = 625 instead of this graph's 14k).
+    """
+    n, n_th = controller.n, controller.n * controller.n_theta
+    z = ca.MX.sym("z", state_size(controller))
+    xbar = ca.MX.sym("xbar", 2 * n)
+    t = ca.MX.sym("t")
+    theta0 = ca.MX.sym("theta0", n_th)
+    qm, qdm = z[:n], z[n : 2 * n]
+    theta, vartheta = z[2 * n : 2 * n + n_th], z[2 * n + n_th :]
+
+    (tau,) = _inline(controller.control, xbar, qm, qdm, theta, vartheta, t)
+    theta_dot, vartheta_dot = _inline(
+        controller.adaptation, xbar, qm, qdm, theta, vartheta, t, tau, theta0
+    )
+    qm_next, qdm_next = rk4_reference(controller.reference, qm, qdm, t, sample_time)
+    z_next = ca.vertcat(
+        qm_next, qdm_next, theta + sample_time * theta_dot, vartheta + sample_time * vartheta_dot
+    )
+    return ca.Function(
+        "step",
+        [z, xbar, t, theta0],
+        [z_next, tau],
+        ["z", "xbar", "t", "theta0"],
+        ["z_next", "tau"],
+        {"cse": True},
+    )
+
+
+def _inline(f: ca.Function, *args: ca.MX) -> list[ca.MX]:
+    """f(*args) expanded into the caller's graph (always_inline), not a call node."""
+    return f.call(list(args), True, False)
+
+
+def rk4_reference(
+    reference: ca.Function, qm: ca.MX, qdm: ca.MX, t: ca.MX, h: float
+) -> tuple[ca.MX, ca.MX]:
+    """One classical RK4 step of the reference model (qM, qdM)' = reference(qM, qdM, t)."""
+    k1 = _inline(reference, qm, qdm, t)
+    k2 = _inline(reference, qm + h / 2 * k1[0], qdm + h / 2 * k1[1], t + h / 2)
+    k3 = _inline(reference, qm + h / 2 * k2[0], qdm + h / 2 * k2[1], t + h / 2)
+    k4 = _inline(reference, qm + h * k3[0], qdm + h * k3[1], t + h)
+    qm_next = qm + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+    qdm_next = qdm + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+    return qm_next, qdm_next
+
+
+def initial_z(controller: object, theta0: np.ndarray) -> np.ndarray:
+    """z(0) = [qM0; qdM0; theta0; vartheta0] from the configuration (spec Section 2)."""
+    config = controller.config
+    return np.concatenate(
+        [
+            np.asarray(config.reference.q0, dtype=float),
+            np.asarray(config.reference.qd0, dtype=float),
+            np.asarray(theta0, dtype=float).ravel(),
+            np.asarray(config.adaptation.vartheta0, dtype=float),
+        ]
+    )
+
+
+# --- the embedded step: the same equations, laid out for a small work array -------------------
+
+MAX_CHUNK = 8  # rules per call of the parameter-update kernel (straight-line SX code)
+
+
+@dataclass(frozen=True, eq=False)
+class EmbeddedStep:
+    """The step as the firmware runs it: `function(z, xbar, t, theta0) -> (tau, seg_0, ..)`.
+
+    Output 0 is tau; output k >= 1 is the slice `segments[k - 1] = (start, length)` of
+    z_next, written by the kernel straight into NAME_state.z_next (the segments cover z
+    once). `functions`: every CasADi Function the step calls, by name.
+    """
+
+    function: ca.Function
+    segments: tuple[tuple[int, int], ...]
+    functions: dict[str, ca.Function]
+
+
+def chunk_size(rules: int) -> int:
+    """Rules per call of the parameter-update kernel: the largest divisor of N up to
+    MAX_CHUNK (N = 625 or 25 -> 5, 81 -> 3), so that the map covers the rules exactly.
+
+    The kernel is straight-line SX code on k rules (about 16 operations each), so the
+    compiler keeps a chunk in registers: 5 measured fastest per byte of flash (gcc -O2,
+    paper arm: k = 5 11.9 us and +4 kB Cortex-M4 text; k = 25 11.2 us and +20 kB; an MX
+    kernel of vector passes on 25 rules 24.9 us)."""
+    return max(d for d in range(1, min(rules, MAX_CHUNK) + 1) if rules % d == 0)
+
+
+def parameter_update(
+    v: ca.MX, v0: ca.MX, m: ca.MX, a: ca.MX, b: ca.MX, box: tuple[float, float], ad, ts: float
+) -> ca.MX:
+    """v + Ts * proj(m a - b (v - v0)): forward Euler of one block of theta (eqs. 24-27).
+
+    The derivative is `laws.parameter_derivative`, as in the controller's adaptation law
+    (`rmfc_codegen.controller.adaptation_law`: `laws.parameter_rate_raw` with the gains of
+    `laws.adaptation_gains`, then `laws.projection`), so the same operations in the same
+    order and the same bits as `sampled_step`."""
+    return v + ts * laws.parameter_derivative(v, v0, m, a, b, box[0], box[1], ad.eps_theta)
+
+
+class _BlockKernels:
+    """One switch per parameter box: if the joint adapts (gate 1), the chunked update
+    mapped over the rules, else a copy (inside the dead zone the update is exactly theta,
+    `laws.dead_zone`), so a joint in its dead zone costs a copy instead of ~15 passes."""
+
+    def __init__(self, rules: int, ad, ts: float):
+        self.rules, self.ad, self.ts = rules, ad, ts
+        self.k = chunk_size(rules)
+        self.functions: dict[str, ca.Function] = {}
+        self._switch: dict[tuple[float, float], ca.Function] = {}
+
+    def _make(self, box: tuple[float, float]) -> ca.Function:
+        j, k, count = len(self._switch), self.k, self.rules // self.k
+        v, v0, m = (ca.SX.sym(name, k) for name in ("v", "v0", "m"))
+        a, b = ca.SX.sym("a"), ca.SX.sym("b")
+        new = parameter_update(v, v0, m, a, b, box, self.ad, self.ts)
+        update = ca.Function(f"theta_update{j}", [v, v0, m, a, b], [new])
+        keep = ca.Function(f"theta_keep{j}", [v, v0, m, a, b], [v])
+        self.functions.update({update.name(): update, keep.name(): keep})
+        if count > 1:  # serial map: a C loop over the chunks, each call on k rules
+            update, keep = update.map(count, "serial"), keep.map(count, "serial")
+            self.functions.update({update.name(): update, keep.name(): keep})
+        switch = ca.Function.if_else(f"theta_block{j}", update, keep)
+        self.functions[switch.name()] = switch
+        return switch
+
+    def __call__(self, gate, v, v0, m, a, b, box: tuple[float, float]) -> ca.MX:
+        """The updated block (k x N/k, column-major = rule order) of v (N entries)."""
+        if box not in self._switch:
+            self._switch[box] = self._make(box)
+        count = self.rules // self.k
+        rep = (lambda x: ca.repmat(x, 1, count)) if count > 1 else (lambda x: x)
+        v, v0 = as_chunks(v, self.k), as_chunks(v0, self.k)
+        return self._switch[box](gate, v, v0, m, rep(a), rep(b))
+
+
+def as_chunks(x: ca.MX, k: int) -> ca.MX:
+    """A column of N entries as a k x N/k matrix (same memory order; free in generated C)."""
+    return ca.reshape(x, k, x.numel() // k)
+
+
+def embedded_step(controller: object, sample_time: float) -> EmbeddedStep:
+    """The step of `sampled_step`, formulated for a small work array (docs/export.md).
+
+    Same equations, same floating-point operations in the same order (so the same bits as
+    `sampled_step`, checked by the tests), but: the firing strengths are one N-vector held
+    as a k x N/k matrix and never copied ([mu; 1] is not formed: ghat_i = omega_i[:N] . mu +
+    omega_i[N]); theta advances block by block through a small kernel mapped over chunks of
+    k rules, each block written straight into z_next, so no N-vector of the adaptation
+    law is live beyond one chunk; a joint inside its dead zone skips its update (a copy).
+    """
+    config, n, rules = controller.config, controller.n, controller.rules
+    n_th, ad, ts = controller.n_theta, config.adaptation, float(sample_time)
+    z = ca.MX.sym("z", state_size(controller))
+    xbar = ca.MX.sym("xbar", 2 * n)
+    t = ca.MX.sym("t")
+    theta0 = ca.MX.sym("theta0", n * n_th)
+    qm, qdm = z[:n], z[n : 2 * n]
+    theta, vartheta = z[2 * n : 2 * n + n * n_th], z[2 * n + n * n_th :]
+    qbar, qdbar = xbar[:n], xbar[n:]
+    k = chunk_size(rules)
+
+    def beta(x, i):
+        return x[i * n_th : i * n_th + rules]
+
+    def omega(x, i):  # the N rule entries of omega_i; entry N (the always-firing rule) apart
+        return x[i * n_th + rules : (i + 1) * n_th - 1]
+
+    def omega_last(x, i):
+        return x[(i + 1) * n_th - 1]
+
+    # rmfc_codegen.controller.controller_terms, with mu as a k x N/k matrix (a reshape of
+    # the Kronecker product, no copy); dot and norm_1 run over the nonzeros in memory order
+    # either way.
+    mu = [as_chunks(m, k) for m in firing_strengths(xbar, config.labels, controller.rule_base)]
+    phis = [phi_term(m) for m in mu]
+    phi = ca.vertcat(*phis) if not controller.rule_base.shared else ca.repmat(phis[0], n, 1)
+    s = laws.sliding_variable(qbar - qm, qdbar - qdm, controller.P)
+    varphi = ca.tanh(s * phi / ad.eps)
+    ell = laws.synthesis_input(qbar, qdbar, t, config.reference)
+    fhat = ca.vertcat(*[ca.dot(as_chunks(beta(theta, i), k), mu[i]) for i in range(n)])
+    ghat = ca.vertcat(
+        *[ca.dot(as_chunks(omega(theta, i), k), mu[i]) + omega_last(theta, i) for i in range(n)]
+    )
+    tau = laws.control_law(ell, fhat, ghat, varphi * vartheta, phi)
+
+    # rmfc_codegen.controller.adaptation_law (the same laws, gains first), block by block.
+    blocks = _BlockKernels(rules, ad, ts)
+    outputs = [tau]
+    segments: list[tuple[int, int]] = []
+    vartheta_next = []
+    for i in range(n):
+        s_i, tau_i = s[i], tau[i]
+        gate = laws.dead_zone(s_i, ad.d0[i])
+        a_beta, b_beta, a_omega, b_omega = laws.adaptation_gains(gate, s_i, tau_i, ad, i)
+        beta_box, omega_box = laws.parameter_boxes(ad, i)
+        start = 2 * n + i * n_th
+        outputs.append(
+            blocks(gate, beta(theta, i), beta(theta0, i), mu[i], a_beta, b_beta, beta_box)
+        )
+        outputs.append(
+            blocks(gate, omega(theta, i), omega(theta0, i), mu[i], a_omega, b_omega, omega_box)
+        )
+        outputs.append(
+            parameter_update(
+                omega_last(theta, i),
+                omega_last(theta0, i),
+                1.0,
+                a_omega,
+                b_omega,
+                omega_box,
+                ad,
+                ts,
+            )
+        )
+        segments += [(start, rules), (start + rules, rules), (start + 2 * rules, 1)]
+        raw_vartheta = laws.vartheta_rate_raw(
+            gate, phi[i], varphi[i], s_i, vartheta[i], ad.vartheta0[i], ad.sigma2, ad.r_vartheta[i]
+        )
+        vartheta_dot = laws.projection(
+            vartheta[i], raw_vartheta, -ad.vartheta_max[i], ad.vartheta_max[i], ad.eps_theta
+        )
+        vartheta_next.append(vartheta[i] + ts * vartheta_dot)
+    qm_next, qdm_next = rk4_reference(controller.reference, qm, qdm, t, ts)
+    outputs += [ca.vertcat(*vartheta_next), qm_next, qdm_next]
+    segments += [(2 * n + n * n_th, n), (0, n), (n, n)]
+    function = ca.Function("step", [z, xbar, t, theta0], outputs, {"cse": True})
+    return EmbeddedStep(function, tuple(segments), blocks.functions)
