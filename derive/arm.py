@@ -10,6 +10,17 @@ Two kinds of serial chain (see docs/arm-format.md):
   ``A_i = Rot_z(theta_i) Trans_z(d_i) Trans_x(a_i) Rot_x(alpha_i)``; the joint variable adds
   to ``theta`` (revolute) or ``d`` (prismatic). Per link: ``mass``, ``com`` (3-vector in link
   frame i) and ``inertia`` (full 3x3 about the centre of mass, in link frame i).
+* ``kind = "frames"``: a general serial chain in URDF form, link frame i follows from link
+  frame i-1 by the joint's fixed origin and its motion,
+  ``T_i = T_{i-1} Trans(xyz_i) Rot_rpy(rpy_i) M_i(q_i)`` with ``M_i = Rot(axis_i, q_i)``
+  (revolute) or ``Trans(axis_i q_i)`` (prismatic). Exact for parallel and nearly parallel
+  axes (no DH conversion). Per link: ``xyz``, ``rpy``, ``axis``, ``mass`` (>= 0: a massless
+  link is fine when later links give its joint inertia), ``com`` and ``inertia`` in link
+  frame i. What URDF loading (`derive.urdf`) produces.
+
+Every kind takes optional joint limits per link: ``range = [lower, upper]`` (rad or m),
+``effort`` (N m or N, > 0) and ``velocity`` (rad/s or m/s, > 0); they do not enter the
+dynamics (nor the cache key), they bound the reference and are reported by the closed loop.
 
 Validation is one routine over the plain mapping form (what ``tomllib`` returns), used both
 for files and for dataclasses, so both give the same messages: each names the source, the
@@ -18,9 +29,6 @@ link and the field, and the bound broken. All problems are collected before rais
 
 from __future__ import annotations
 
-import keyword
-import math
-import numbers
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -29,12 +37,14 @@ from typing import Any
 
 import numpy as np
 
-KINDS = ("planar", "dh")
-JOINT_TYPES = ("revolute", "prismatic")
-
-# Relative tolerance of the inertia checks: a matrix typed with ~12 significant digits, or
-# rotated in double precision, must pass; a physically wrong one is off by far more.
-INERTIA_RTOL = 1e-9
+from .arm_schema import (  # noqa: F401  (re-exported: the format's constants)
+    INERTIA_RTOL,
+    JOINT_TYPES,
+    KINDS,
+    LIMIT_FIELDS,
+    MIN_AXIS_NORM,
+    check_mapping,
+)
 
 
 class ArmError(ValueError):
@@ -62,6 +72,9 @@ class PlanarLink:
     name: str | None = None
     joint_name: str | None = None
     joint: str = "revolute"
+    range: tuple[float, float] | None = None  # joint position limits (lower, upper)
+    effort: float | None = None  # joint torque / force limit
+    velocity: float | None = None  # joint speed limit
 
 
 @dataclass(frozen=True)
@@ -78,6 +91,29 @@ class DHLink:
     inertia: tuple[tuple[float, float, float], ...]  # 3x3 about the com, link frame i
     name: str | None = None
     joint_name: str | None = None
+    range: tuple[float, float] | None = None  # joint position limits (lower, upper)
+    effort: float | None = None  # joint torque / force limit
+    velocity: float | None = None  # joint speed limit
+
+
+@dataclass(frozen=True)
+class FrameLink:
+    """One link of a URDF-form chain: joint i's origin (``xyz``, ``rpy``: the pose of joint
+    frame i at q = 0 in link frame i-1, link 0 the base), its ``axis`` (unit, joint frame)
+    and link i's inertia; link frame i is joint frame i moved by q_i."""
+
+    joint: str  # "revolute" (rotation about axis) or "prismatic" (translation along it)
+    xyz: tuple[float, float, float]
+    rpy: tuple[float, float, float]  # URDF roll-pitch-yaw: Rz(yaw) Ry(pitch) Rx(roll)
+    axis: tuple[float, float, float]
+    mass: float  # >= 0
+    com: tuple[float, float, float]  # in link frame i
+    inertia: tuple[tuple[float, float, float], ...]  # 3x3 about the com, link frame i axes
+    name: str | None = None
+    joint_name: str | None = None
+    range: tuple[float, float] | None = None  # joint position limits (lower, upper)
+    effort: float | None = None  # joint torque / force limit
+    velocity: float | None = None  # joint speed limit
 
 
 @dataclass(frozen=True)
@@ -86,7 +122,7 @@ class Arm:
     (3 entries; for a planar arm its z entry has no effect). Validated on construction."""
 
     kind: str
-    links: tuple[PlanarLink | DHLink, ...]
+    links: tuple[PlanarLink | DHLink | FrameLink, ...]
     gravity: tuple[float, float, float]
     name: str | None = None
 
@@ -110,206 +146,55 @@ class Arm:
 
 
 # ----------------------------------------------------------------------------------------
-# Schema. A field spec is (type tag, required).
-_TOP = {"kind": ("kind", True), "name": ("name", False), "gravity": ("gravity", True),
-        "links": ("links", True)}
-_PLANAR = {
-    "length": ("number", True), "mass": ("number", True), "com": ("vec2", True),
-    "inertia": ("number", True), "name": ("name", False), "joint_name": ("name", False),
-    "joint": ("joint", False),
-}
-_DH = {
-    "joint": ("joint", True), "a": ("number", True), "alpha": ("number", True),
-    "d": ("number", True), "theta": ("number", True), "mass": ("number", True),
-    "com": ("vec3", True), "inertia": ("mat3", True), "name": ("name", False),
-    "joint_name": ("name", False),
-}
-
-
-def _is_number(x: Any) -> bool:
-    return isinstance(x, numbers.Real) and not isinstance(x, bool)
-
-
-def _fmt(x: Any) -> str:
-    return repr(x) if not isinstance(x, float) else f"{x:.6g}"
-
-
-def _check_value(tag: str, value: Any) -> str | None:
-    """Type and finiteness of one value; returns what is wrong, or None."""
-    if tag == "number":
-        if not _is_number(value):
-            return f"must be a number, got {type(value).__name__} {value!r}"
-        if not math.isfinite(value):
-            return f"must be finite, got {value!r}"
-        return None
-    if tag in ("vec2", "vec3", "gravity"):
-        size = {"vec2": (2,), "vec3": (3,), "gravity": (3,)}[tag]
-        if not isinstance(value, list | tuple) or len(value) not in size:
-            return f"must be a list of {size[0]} numbers, got {value!r}"
-        for x in value:
-            if not _is_number(x):
-                return f"must be a list of {size[0]} numbers, got {value!r}"
-            if not math.isfinite(x):
-                return f"entries must be finite, got {value!r}"
-        return None
-    if tag == "mat3":
-        if not (isinstance(value, list | tuple) and len(value) == 3 and all(
-                isinstance(r, list | tuple) and len(r) == 3 for r in value)):
-            return f"must be a 3x3 list of lists of numbers, got {value!r}"
-        for row in value:
-            for x in row:
-                if not _is_number(x):
-                    return f"must be a 3x3 list of lists of numbers, got {value!r}"
-                if not math.isfinite(x):
-                    return f"entries must be finite, got {value!r}"
-        return None
-    if tag == "name":
-        if not isinstance(value, str):
-            return f"must be a string, got {value!r}"
-        if not value.isidentifier() or keyword.iskeyword(value):
-            return f"must be a valid identifier (letters, digits, _; not a keyword), got {value!r}"
-        return None
-    if tag == "joint":
-        if value not in JOINT_TYPES:
-            return f"unknown joint type {value!r}, expected one of {', '.join(JOINT_TYPES)}"
-        return None
-    if tag == "links":
-        return None  # checked by check_mapping, which needs the kind first
-    if tag == "kind":
-        if value not in KINDS:
-            return f"unknown arm kind {value!r}, expected one of {', '.join(KINDS)}"
-        return None
-    raise AssertionError(tag)  # pragma: no cover - schema tags are fixed above
-
-
-def _check_inertia3(matrix: list) -> str | None:
-    """Symmetry, positive semidefiniteness and the triangle inequality of the principal
-    moments (I_a <= I_b + I_c for every permutation: a rigid body's mass lies somewhere)."""
-    m = np.array(matrix, dtype=float)
-    scale = float(np.max(np.abs(m)))
-    tol = INERTIA_RTOL * max(scale, np.finfo(float).tiny)
-    asym = float(np.max(np.abs(m - m.T)))
-    if asym > tol:
-        return f"must be symmetric, |I - I^T| = {asym:.3g} > {tol:.3g}"
-    moments = np.linalg.eigvalsh(0.5 * (m + m.T))
-    if moments[0] < -tol:
-        return ("must be positive semidefinite, smallest principal moment "
-                f"{moments[0]:.6g} < 0")
-    if moments[2] > moments[0] + moments[1] + tol:
-        return ("principal moments must satisfy the triangle inequality "
-                f"I_max <= sum of the other two, got {moments[2]:.6g} > "
-                f"{moments[0]:.6g} + {moments[1]:.6g}")
-    return None
-
-
-def _link_where(source: str, i: int, link: Any) -> str:
-    name = link.get("name") if isinstance(link, Mapping) else None
-    label = f" ({name!r})" if isinstance(name, str) else ""
-    return f"{source}: link {i + 1}{label}"
-
-
-def _check_fields(data: Mapping, schema: dict, where: str) -> list[str]:
-    problems = []
-    for key in data:
-        if key not in schema:
-            problems.append(f'{where}: unknown field "{key}" (allowed: {", ".join(schema)})')
-    for key, (tag, required) in schema.items():
-        if key not in data:
-            if required:
-                problems.append(f'{where}: missing field "{key}"')
-            continue
-        what = _check_value(tag, data[key])
-        if what:
-            problems.append(f'{where}: field "{key}" {what}')
-    return problems
-
-
-def check_mapping(data: Any, source: str) -> list[str]:
-    """All problems of an arm in mapping form (as read from TOML); empty if valid."""
-    if not isinstance(data, Mapping):
-        return [f"{source}: an arm must be a table, got {type(data).__name__}"]
-    problems = _check_fields(data, _TOP, source)
-    if problems and ("kind" not in data or "links" not in data):
-        return problems
-    kind = data.get("kind")
-    links = data.get("links")
-    if not isinstance(links, list | tuple) or not all(isinstance(x, Mapping) for x in links):
-        problems.append(f'{source}: field "links" must be an array of tables ([[links]])')
-        return problems
-    if len(links) == 0:
-        problems.append(f'{source}: field "links" has zero links, need at least 1')
-        return problems
-    schema = _PLANAR if kind == "planar" else _DH if kind == "dh" else None
-    if schema is None:
-        return problems
-    seen: dict[str, dict[str, int]] = {"name": {}, "joint_name": {}}
-    for i, link in enumerate(links):
-        where = _link_where(source, i, link)
-        link_problems = _check_fields(link, schema, where)
-        problems += link_problems
-        bad = {p.split('"')[1] for p in link_problems if '"' in p}
-        problems += _check_bounds(kind, link, bad, where)
-        for key in seen:
-            value = link.get(key)
-            if isinstance(value, str) and key not in bad:
-                if value in seen[key]:
-                    problems.append(f'{where}: field "{key}" duplicate name {value!r} '
-                                    f"(also link {seen[key][value] + 1})")
-                else:
-                    seen[key][value] = i
-    return problems
-
-
-def _check_bounds(kind: str, link: Mapping, bad: set[str], where: str) -> list[str]:
-    """Physical bounds of the fields that passed the type checks."""
-    problems = []
-
-    def ok(key: str) -> bool:
-        return key in link and key not in bad
-
-    if ok("mass") and not link["mass"] > 0:
-        problems.append(f'{where}: field "mass" must be > 0, got {_fmt(link["mass"])}')
-    if kind == "planar":
-        if ok("length") and link["length"] < 0:
-            problems.append(f'{where}: field "length" must be >= 0, got {_fmt(link["length"])}')
-        if ok("inertia") and link["inertia"] < 0:
-            problems.append(f'{where}: field "inertia" must be >= 0 (positive semidefinite), '
-                            f'got {_fmt(link["inertia"])}')
-        if link.get("joint", "revolute") != "revolute" and "joint" not in bad:
-            problems.append(f'{where}: field "joint" unknown joint type {link["joint"]!r} for a '
-                            'planar chain, expected revolute (use kind = "dh" for prismatic)')
-    elif ok("inertia"):
-        what = _check_inertia3(link["inertia"])
-        if what:
-            problems.append(f'{where}: field "inertia" {what}')
-    return problems
-
-
 # ----------------------------------------------------------------------------------------
 def _build(data: Mapping) -> Arm:
     """Dataclasses from an already validated mapping (plain floats and tuples)."""
     kind = data["kind"]
-    links: list[PlanarLink | DHLink] = []
+    links: list[PlanarLink | DHLink | FrameLink] = []
     for link in data["links"]:
-        if kind == "planar":
+        limits = _limits(link)
+        if kind == "frames":
+            axis = np.asarray(link["axis"], float)
+            links.append(FrameLink(
+                joint=link["joint"], xyz=_floats(link["xyz"]), rpy=_floats(link["rpy"]),
+                axis=_floats(axis / np.linalg.norm(axis)), mass=float(link["mass"]),
+                com=_floats(link["com"]),
+                inertia=tuple(_floats(row) for row in link["inertia"]),
+                name=link.get("name"), joint_name=link.get("joint_name"), **limits))
+        elif kind == "planar":
             links.append(PlanarLink(
                 length=float(link["length"]), mass=float(link["mass"]),
                 com=tuple(float(x) for x in link["com"]), inertia=float(link["inertia"]),
                 name=link.get("name"), joint_name=link.get("joint_name"),
-                joint=link.get("joint", "revolute")))
+                joint=link.get("joint", "revolute"), **limits))
         else:
             links.append(DHLink(
                 joint=link["joint"], a=float(link["a"]), alpha=float(link["alpha"]),
                 d=float(link["d"]), theta=float(link["theta"]), mass=float(link["mass"]),
                 com=tuple(float(x) for x in link["com"]),
                 inertia=tuple(tuple(float(x) for x in row) for row in link["inertia"]),
-                name=link.get("name"), joint_name=link.get("joint_name")))
+                name=link.get("name"), joint_name=link.get("joint_name"), **limits))
     arm = object.__new__(Arm)  # skip __post_init__: the mapping was validated already
     for key, value in (("kind", kind), ("links", tuple(links)),
                        ("gravity", tuple(float(x) for x in data["gravity"])),
                        ("name", data.get("name"))):
         object.__setattr__(arm, key, value)
     return arm
+
+
+def _floats(values: Any) -> tuple[float, ...]:
+    return tuple(float(x) + 0.0 for x in values)
+
+
+def _limits(link: Mapping) -> dict[str, Any]:
+    """The optional limit fields of a validated link mapping, as dataclass keywords."""
+    out: dict[str, Any] = {}
+    if "range" in link:
+        out["range"] = _floats(link["range"])
+    for key in ("effort", "velocity"):
+        if key in link:
+            out[key] = float(link[key])
+    return out
 
 
 def _link_to_mapping(link: Any) -> Any:
@@ -320,9 +205,15 @@ def _link_to_mapping(link: Any) -> Any:
         out = {"joint": link.joint, "a": link.a, "alpha": link.alpha, "d": link.d,
                "theta": link.theta, "mass": link.mass, "com": _plain(link.com),
                "inertia": _plain(link.inertia)}
+    elif isinstance(link, FrameLink):
+        out = {"joint": link.joint, "xyz": _plain(link.xyz), "rpy": _plain(link.rpy),
+               "axis": _plain(link.axis), "mass": link.mass, "com": _plain(link.com),
+               "inertia": _plain(link.inertia)}
     else:
         return link  # reported by the validator as "not a table"
-    for key in ("name", "joint_name"):
+    if link.range is not None:
+        out["range"] = _plain(link.range)
+    for key in ("name", "joint_name", "effort", "velocity"):
         if getattr(link, key) is not None:
             out[key] = getattr(link, key)
     return out
@@ -399,10 +290,14 @@ def shipped_arms() -> list[str]:
 
 def arm_path(spec: str | Path) -> Path:
     """The file an ARM argument names: a path as given, or a shipped arm's file by name
-    (``paper_2link``, ``ur5_like``, ...) when no such path exists."""
+    (``paper_2link``, ``ur5_like``, ...) or by its file name (``paper_2link.toml``, as the
+    exported packages' regenerate command writes it) when no such path exists."""
     path = Path(spec)
-    if not path.exists() and str(spec) in shipped_arms():
-        return ARMS_DIR / f"{spec}.toml"
+    if path.exists():
+        return path
+    name = path.stem if path.suffix == ".toml" and path.name == str(spec) else str(spec)
+    if name in shipped_arms():
+        return ARMS_DIR / f"{name}.toml"
     return path
 
 

@@ -22,10 +22,12 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
-from .arm import Arm, arm_to_mapping
+from .arm import LIMIT_FIELDS, Arm, arm_to_mapping
 
 # Bump when the model format or the derivation changes what it produces.
-FORMAT = 1
+FORMAT = 2  # 2: H by CRBA, C qd by RNEA (`derive.recursive`); C in its own entry
+# The modules whose code the key hashes: everything between an Arm and its model.
+DERIVATION_MODULES = ("arm.py", "derivation.py", "dh.py", "model.py", "recursive.py")
 
 
 def package_version() -> str:
@@ -50,15 +52,20 @@ def derivation_code_hash() -> str:
     checkout (same package version) must not be served a model the old code derived."""
     here = Path(__file__).parent
     digest = hashlib.sha256()
-    for name in ("arm.py", "derivation.py", "model.py"):
+    for name in DERIVATION_MODULES:
         digest.update((here / name).read_bytes())
     return digest.hexdigest()
 
 
-def arm_key(arm: Arm) -> str:
-    """Content hash of the arm (names included: they appear in generated source)."""
-    blob = json.dumps({"arm": arm_to_mapping(arm), "version": package_version(),
-                       "code": derivation_code_hash(), "format": FORMAT},
+def arm_key(arm: Arm, part: str = "dynamics") -> str:
+    """Content hash of the arm (names included: they appear in generated source; joint
+    limits left out: they do not enter the dynamics) and of which ``part`` of the model the
+    entry holds ("dynamics": H, C qd, g; "christoffel": the C matrix, derived on request)."""
+    data = arm_to_mapping(arm)
+    data["links"] = [{k: v for k, v in link.items() if k not in LIMIT_FIELDS}
+                     for link in data["links"]]
+    blob = json.dumps({"arm": data, "version": package_version(),
+                       "code": derivation_code_hash(), "format": FORMAT, "part": part},
                       sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()
 

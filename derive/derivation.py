@@ -28,7 +28,8 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .arm import Arm, DHLink, PlanarLink
+from .arm import Arm, DHLink, FrameLink, PlanarLink
+from .dh import rpy_matrix
 
 # cos/sin of a DH twist below this are the rounding of cos(pi/2) etc. in double precision
 # (|cos(fl(pi/2))| = 6.1e-17): snap them to exact 0 so the symbolic products stay small.
@@ -101,7 +102,7 @@ class Derivation:
     qd: tuple[sp.Symbol, ...]
     assignments: tuple[tuple[sp.Symbol, sp.Expr], ...]
     H: tuple[tuple[sp.Expr, ...], ...]
-    C: tuple[tuple[sp.Expr, ...], ...]
+    C: tuple[tuple[sp.Expr, ...], ...] | None
     Cqd: tuple[sp.Expr, ...]
     g: tuple[sp.Expr, ...]
     seconds: float
@@ -195,32 +196,75 @@ def _dh_kinematics(prog: Program, arm: Arm) -> tuple[list[_LinkKinematics], list
                    for r in range(3)]
         rot = _matmul(prog, rot, local_rot)
         pos = new_pos
-        com = [_num(x) for x in link.com]
-        p = [prog.let(pos[r] + sum((rot[r][k] * com[k] for k in range(3)), zero))
-             for r in range(3)]
-        inertia = [[_num(x) for x in row] for row in link.inertia]
-        ri = _matmul(prog, rot, inertia)
-        world = [[None] * 3 for _ in range(3)]
-        for r in range(3):
-            for s in range(r, 3):
-                world[r][s] = world[s][r] = prog.let(
-                    sum((ri[r][k] * rot[s][k] for k in range(3)), zero))
-        out.append(_LinkKinematics(p, rot, world, None))
+        out.append(_spatial_link(prog, rot, pos, link))
     return out, axes
+
+
+def _spatial_link(prog: Program, rot: list[list], pos: list, link: DHLink | FrameLink
+                  ) -> _LinkKinematics:
+    """Link i's com p = o_i + R_i c_i and its inertia in world axes R_i I_i R_i^T."""
+    zero = sp.Integer(0)
+    com = [_num(x) for x in link.com]
+    p = [prog.let(pos[r] + sum((rot[r][k] * com[k] for k in range(3)), zero)) for r in range(3)]
+    inertia = [[_num(x) for x in row] for row in link.inertia]
+    ri = _matmul(prog, rot, inertia)
+    world = [[None] * 3 for _ in range(3)]
+    for r in range(3):
+        for s in range(r, 3):
+            world[r][s] = world[s][r] = prog.let(
+                sum((ri[r][k] * rot[s][k] for k in range(3)), zero))
+    return _LinkKinematics(p, rot, world, None)
+
+
+def _frames_kinematics(prog: Program, arm: Arm) -> tuple[list[_LinkKinematics], list]:
+    """URDF frames: T_i = T_{i-1} T_origin_i M_i(q_i), T_origin_i = (Rot_rpy(rpy_i), xyz_i).
+
+    Revolute, Rodrigues about the unit axis k: R_o Rot(k, q) = A + cos(q) B + sin(q) D with
+    the numeric A = R_o k k^T, B = R_o - A, D = R_o [k]x, so the local rotation is linear in
+    cos and sin; the joint translates nothing. Prismatic: rotation R_o, translation
+    xyz + R_o k q. Joint i's world axis is R_{i-1} R_o k. No parameter is fitted, so nearly
+    parallel axes are as exact as any other (the DH conversion of `derive.dh` is not)."""
+    zero, one = sp.Integer(0), sp.Integer(1)
+    rot = [[one, zero, zero], [zero, one, zero], [zero, zero, one]]
+    pos = [zero, zero, zero]
+    out, axes = [], []
+    for i, link in enumerate(arm.links):
+        assert isinstance(link, FrameLink)
+        r_o = rpy_matrix(link.rpy)
+        k = [float(x) for x in link.axis]
+        u = r_o @ k  # the axis in link frame i-1
+        axes.append([prog.let(sum((rot[r][c] * _num(_snap(u[c])) for c in range(3)), zero))
+                     for r in range(3)])
+        xyz = [_num(x) for x in link.xyz]
+        if link.joint == "revolute":
+            ct, st = _trig(prog, prog.q[i])
+            a = [[u[r] * k[c] for c in range(3)] for r in range(3)]
+            skew = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]]
+            d = [[sum(r_o[r][m] * skew[m][c] for m in range(3)) for c in range(3)]
+                 for r in range(3)]
+            local_rot = [[_num(_snap(a[r][c])) + ct * _num(_snap(r_o[r][c] - a[r][c]))
+                          + st * _num(_snap(d[r][c])) for c in range(3)] for r in range(3)]
+            local_pos = xyz
+        else:
+            local_rot = [[_num(_snap(r_o[r][c])) for c in range(3)] for r in range(3)]
+            local_pos = [xyz[r] + _num(_snap(u[r])) * prog.q[i] for r in range(3)]
+        pos = [prog.let(pos[r] + sum((rot[r][c] * local_pos[c] for c in range(3)), zero))
+               for r in range(3)]
+        rot = _matmul(prog, rot, local_rot)
+        out.append(_spatial_link(prog, rot, pos, link))
+    return out, axes
+
+
+KINEMATICS = {"planar": _planar_kinematics, "dh": _dh_kinematics, "frames": _frames_kinematics}
 
 
 def derive(arm: Arm) -> Derivation:
     """H, C (Christoffel form), C qd and g of ``arm`` (equations in the module docstring)."""
     start = time.perf_counter()
     n = arm.n
-    q = [sp.Symbol(f"q{j}") for j in range(n)]
-    qd = [sp.Symbol(f"qd{j}") for j in range(n)]
-    prog = Program(q)
+    prog, qd = start_program(n)
     zero = sp.Integer(0)
-    if arm.kind == "planar":
-        links, axes = _planar_kinematics(prog, arm)
-    else:
-        links, axes = _dh_kinematics(prog, arm)
+    links, axes = KINEMATICS[arm.kind](prog, arm)
     revolute = [j == "revolute" for j in arm.joint_types]
     grav = [_num(x) for x in arm.gravity]
 
@@ -256,17 +300,31 @@ def derive(arm: Arm) -> Derivation:
           for j in range(n)] for k in range(n)]
     Cqd = [prog.let(sum((C[k][j] * qd[j] for j in range(n)), zero)) for k in range(n)]
 
-    outputs = [x for row in H for x in row] + [x for row in C for x in row] + Cqd + g
+    return finish(prog, qd, start, H, C, Cqd, g)
+
+
+def start_program(n: int) -> tuple[Program, list[sp.Symbol]]:
+    """An empty program over joint symbols q0.. (``prog.q``) and the speed symbols qd0.."""
+    return Program([sp.Symbol(f"q{j}") for j in range(n)]), [sp.Symbol(f"qd{j}")
+                                                             for j in range(n)]
+
+
+def finish(prog: Program, qd: list[sp.Symbol], start: float, H: list[list], C: list[list] | None,
+           Cqd: list, g: list) -> Derivation:
+    """The `Derivation` of outputs H, C (None: not derived), C qd, g of ``prog``: the bindings
+    they reach, shared by `_share`, and the seconds since ``start``."""
+    outputs = [x for row in H for x in row] + [x for row in C or () for x in row] + Cqd + g
     assignments, alias = _share(prog, outputs)
 
     def out(x: sp.Expr) -> sp.Expr:
         return x.xreplace(alias) if alias else x
 
     return Derivation(
-        n=n, q=tuple(q), qd=tuple(qd), assignments=assignments,
+        n=len(prog.q), q=tuple(prog.q), qd=tuple(qd), assignments=assignments,
         H=tuple(tuple(out(x) for x in r) for r in H),
-        C=tuple(tuple(out(x) for x in r) for r in C), Cqd=tuple(out(x) for x in Cqd),
-        g=tuple(out(x) for x in g), seconds=time.perf_counter() - start)
+        C=None if C is None else tuple(tuple(out(x) for x in r) for r in C),
+        Cqd=tuple(out(x) for x in Cqd), g=tuple(out(x) for x in g),
+        seconds=time.perf_counter() - start)
 
 
 def _share(prog: Program, outputs: list[sp.Expr]

@@ -1,7 +1,12 @@
-"""`derive_dynamics(arm) -> Dynamics`: derivation (or cache), CasADi and NumPy forms."""
+"""`derive_dynamics(arm) -> Dynamics`: derivation (or cache), CasADi and NumPy forms.
+
+H (CRBA), C qd (RNEA) and g come from `derive.recursive`; the C matrix (Christoffel form,
+`derive.derivation`, O(n^3) and most of the old derivation time) is derived, cached and
+translated only when `Dynamics.C` or `Dynamics.coriolis_matrix` is first used."""
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,13 +29,15 @@ from .model import (
     to_latex,
     to_python_source,
 )
+from .recursive import derive_recursive
 
 
 @dataclass(frozen=True)
 class DeriveStats:
     """What the derivation cost. ``derive_seconds`` is the SymPy time of the run that
     filled the cache (also reported on a cache hit); ``translate_seconds`` this process's
-    CasADi + NumPy translation; ``operations`` counts the shared program's operations."""
+    CasADi + NumPy translation; ``operations`` counts the shared program's operations
+    (H, C qd, g: the lazily derived C matrix is not part of them)."""
 
     derive_seconds: float
     translate_seconds: float
@@ -44,16 +51,16 @@ class DeriveStats:
 class Dynamics:
     """H(q) qdd + C(q, qd) qd + g(q) = tau of one arm.
 
-    CasADi SX Functions (callable on DM, SX or MX): ``H(q)`` n x n, ``C(q, qd)`` n x n in
-    Christoffel form, ``Cqd(q, qd)`` the vector C qd, ``g(q)``, and
-    ``forward(q, qd, tau) = H^-1 (tau - C qd - g)`` by an LDL^T solve. The NumPy methods
-    evaluate generated Python source of the same model (`python_source`).
+    CasADi SX Functions (callable on DM, SX or MX): ``H(q)`` n x n (CRBA), ``Cqd(q, qd)``
+    the vector C qd (RNEA), ``g(q)``, ``forward(q, qd, tau) = H^-1 (tau - C qd - g)`` by an
+    LDL^T solve, and ``C(q, qd)`` n x n in Christoffel form, derived on first use. The NumPy
+    methods evaluate generated Python source of the same model (`python_source`; the C
+    matrix's source is `christoffel_source`).
     """
 
     n: int
     arm: Arm
     H: ca.Function
-    C: ca.Function
     Cqd: ca.Function
     g: ca.Function
     forward: ca.Function
@@ -61,6 +68,26 @@ class Dynamics:
     python_source: str = field(repr=False, compare=False)
     stats: DeriveStats = field(compare=False)
     _numpy: dict[str, Callable] = field(repr=False, compare=False)
+    _christoffel: Callable[[], dict] = field(repr=False, compare=False)
+
+    @functools.cached_property
+    def _c_parts(self) -> tuple[ca.Function, str, dict[str, Callable]]:
+        model = self._christoffel()
+        n = self.n
+        q, qd = ca.SX.sym("q", n), ca.SX.sym("qd", n)
+        c = ca.Function("C", [q, qd], [to_casadi(model, q, qd)["C"]], ["q", "qd"], ["C"])
+        source = to_python_source(model, f"{self.arm.name or 'arm'} (Christoffel C)")
+        return c, source, compile_python(source)
+
+    @property
+    def C(self) -> ca.Function:
+        """C(q, qd), n x n, Christoffel form (Hdot - 2C skew-symmetric); derived on first use."""
+        return self._c_parts[0]
+
+    @property
+    def christoffel_source(self) -> str:
+        """Generated Python source of the Christoffel model (``coriolis_matrix``)."""
+        return self._c_parts[1]
 
     def _vec(self, x: Any, what: str) -> np.ndarray:
         a = np.asarray(x, dtype=float).reshape(-1)
@@ -74,7 +101,7 @@ class Dynamics:
 
     def coriolis_matrix(self, q: Any, qd: Any) -> np.ndarray:
         """C(q, qd), n x n (Christoffel form)."""
-        return self._numpy["coriolis_matrix"](self._vec(q, "q"), self._vec(qd, "qd"))
+        return self._c_parts[2]["coriolis_matrix"](self._vec(q, "q"), self._vec(qd, "qd"))
 
     def coriolis(self, q: Any, qd: Any) -> np.ndarray:
         """The vector C(q, qd) qd."""
@@ -100,20 +127,37 @@ def _functions(model: dict) -> dict[str, ca.Function]:
     qdd = ldl_solve(ex["H"], tau - ex["Cqd"] - ex["g"])
     return {
         "H": ca.Function("H", [q], [ex["H"]], ["q"], ["H"]),
-        "C": ca.Function("C", [q, qd], [ex["C"]], ["q", "qd"], ["C"]),
         "Cqd": ca.Function("Cqd", [q, qd], [ex["Cqd"]], ["q", "qd"], ["Cqd"]),
         "g": ca.Function("g", [q], [ex["g"]], ["q"], ["g"]),
         "forward": ca.Function("forward", [q, qd, tau], [qdd], ["q", "qd", "tau"], ["qdd"]),
     }
 
 
-def _valid_model(model: Any, n: int) -> bool:
+def _valid_model(model: Any, n: int, with_c: bool = False) -> bool:
     try:
         return (model["n"] == n and len(model["H"]) == n and len(model["Cqd"]) == n
-                and len(model["g"]) == n and len(model["C"]) == n
+                and len(model["g"]) == n and (not with_c or len(model["C"]) == n)
                 and is_finite_model(model))
     except (KeyError, TypeError):
         return False
+
+
+def _cached_model(arm: Arm, derive_fn: Callable, part: str, cache: bool,
+                  directory: Path) -> tuple[dict, float, bool, Path | None]:
+    """(model, derivation seconds, cache hit, entry path) of one part of the model."""
+    key = _cache.arm_key(arm, part)
+    entry = _cache.read(directory, key) if cache else None
+    with_c = part == "christoffel"
+    if entry is not None and _valid_model(entry.get("model"), arm.n, with_c):
+        return (entry["model"], float(entry.get("derive_seconds", 0.0)), True,
+                directory / f"{key}.json")
+    derivation = derive_fn(arm)
+    model = model_from_derivation(derivation)
+    path = None
+    if cache:
+        path = _cache.write(directory, key, {"model": model,
+                                             "derive_seconds": derivation.seconds})
+    return model, derivation.seconds, False, path
 
 
 def derive_dynamics(arm: Arm, *, cache: bool = True,
@@ -126,18 +170,8 @@ def derive_dynamics(arm: Arm, *, cache: bool = True,
     if not isinstance(arm, Arm):
         raise ArmError([f"derive_dynamics needs a derive.Arm, got {type(arm).__name__}"])
     directory = Path(cache_dir) if cache_dir is not None else _cache.default_cache_dir()
-    key = _cache.arm_key(arm)
-    entry = _cache.read(directory, key) if cache else None
-    hit = entry is not None and _valid_model(entry.get("model"), arm.n)
-    path: Path | None = directory / f"{key}.json" if hit else None
-    if hit:
-        model, derive_seconds = entry["model"], float(entry.get("derive_seconds", 0.0))
-    else:
-        derivation = derive(arm)
-        model, derive_seconds = model_from_derivation(derivation), derivation.seconds
-        if cache:
-            path = _cache.write(directory, key, {"model": model,
-                                                 "derive_seconds": derive_seconds})
+    model, derive_seconds, hit, path = _cached_model(arm, derive_recursive, "dynamics",
+                                                     cache, directory)
     start = time.perf_counter()
     functions = _functions(model)
     source = to_python_source(model, arm.name or "arm")
@@ -148,5 +182,9 @@ def derive_dynamics(arm: Arm, *, cache: bool = True,
         operations=count_operations(model),
         casadi_instructions={k: int(f.n_instructions()) for k, f in functions.items()},
         cache_hit=hit, cache_path=str(path) if path else None)
+
+    def christoffel() -> dict:  # the old Jacobian/Christoffel derivation, for C only
+        return _cached_model(arm, derive, "christoffel", cache, directory)[0]
+
     return Dynamics(n=arm.n, arm=arm, model=model, python_source=source, stats=stats,
-                    _numpy=namespace, **functions)
+                    _numpy=namespace, _christoffel=christoffel, **functions)

@@ -1,72 +1,49 @@
 """URDF import (and export) of serial chains: `load_urdf(path) -> Arm`.
 
-A URDF file is parsed by `yourdfpy` (a maintained, pure-Python URDF parser on PyPI; only its
-XML model is used: no meshes, no scene graph). The kinematic tree must be one serial chain
-of moving joints (``revolute``, ``continuous`` = revolute, ``prismatic``); ``fixed`` joints
-are merged: every link rigidly attached to a moving body (by any tree of fixed joints) adds
-its mass, centre of mass and inertia to that body (parallel-axis theorem), links fixed to the
-root are the base and drop out. Refused, with a message naming the file, the joint or link
-and the reason: ``floating`` / ``planar`` / unknown joint types, ``mimic`` joints, branched
-trees (two moving chains below one link), closed chains (a link that is the child of two
-joints), several roots, a moving body without mass, zero joint axes.
+A URDF file is read by `derive.urdf_xml` (the standard library's ElementTree; only the
+kinematic and inertial elements, no meshes, so no mesh library is installed for it). Which
+serial chain of the tree is used, and how every other link is merged into it (fixed joints,
+joints off the chain, ``<mimic>`` and locked joints; ``tip``, ``base``, ``lock``):
+`derive.urdf_chain`. Refused, with a message naming the file, the joint or link and the
+reason: ``floating`` / ``planar`` / unknown joint types, free joints that branch (without a
+``tip``), closed chains (a link that is the child of two joints), several roots, zero joint
+axes, a selection that is not a chain, names that are not in the file.
 
-Why the chain is converted to standard Denavit-Hartenberg form, and how: `derive.dh`.
+The arm keeps the URDF's own frames (``kind = "frames"``: each joint's origin transform and
+axis, each body's inertia in its link frame), as rigid-body libraries do: exact for parallel
+and nearly parallel axes. ``kind="dh"`` converts to standard Denavit-Hartenberg form instead
+(`derive.dh`), which is ill-conditioned for nearly parallel axes (a calibrated arm) and is
+kept for arms that want a DH table. Joint limits (``<limit lower upper effort velocity>``)
+reach the arm's links (``range``, ``effort``, ``velocity``).
 """
 
 from __future__ import annotations
 
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from .arm import Arm, ArmError, DHLink, PlanarLink, arm_from_mapping, load_arm
-from .dh import GEOM_TOL, SNAP, clean, dh_frames, matrix_rpy, perpendicular, unit
+from .arm import Arm, ArmError, DHLink, FrameLink, PlanarLink, arm_from_mapping, load_arm
+from .dh import SNAP, clean, dh_frames, matrix_rpy, perpendicular
 from .dh import DHFrames as DHFrames  # re-exported
 from .dh import rpy_matrix as rpy_matrix  # re-exported (URDF's rotation convention)
+from .urdf_chain import MOVING, Body, ChainJoint, UrdfChain, motion, select
+from .urdf_chain import combine as combine  # re-exported
+from .urdf_xml import Robot, read_robot
 
 # Gravity of an imported URDF in its root frame: URDF has no gravity element and ROS's
 # convention is z up, so the default is 9.81 m/s^2 along -z.
 DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
-MOVING = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}
-
-
-# --- plain data of a parsed chain -------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ChainJoint:
-    """One moving joint at q = 0, in the URDF root frame."""
-
-    name: str
-    joint: str  # "revolute" or "prismatic"
-    point: tuple[float, float, float]  # a point of the joint axis (the joint frame origin)
-    axis: tuple[float, float, float]  # unit axis direction (positive q turns/moves along it)
-    limits: tuple[float, float] | None  # (lower, upper) from <limit>, None if absent/continuous
-
-
-@dataclass(frozen=True)
-class Body:
-    """A rigid body moved by one joint: its links (merged across fixed joints) at q = 0."""
-
-    name: str  # the child link of the moving joint
-    links: tuple[str, ...]
-    mass: float
-    com: tuple[float, float, float]  # root frame
-    inertia: tuple[tuple[float, float, float], ...]  # about the com, root-frame axes
-
-
-@dataclass(frozen=True)
-class UrdfChain:
-    """A URDF serial chain: joints[i] moves bodies[i] (and everything after it)."""
-
-    name: str
-    joints: tuple[ChainJoint, ...]
-    bodies: tuple[Body, ...]
+# What a URDF becomes: its own frames (exact), or a standard-DH table (`derive.dh`).
+URDF_KINDS = ("frames", "dh")
+DEFAULT_KIND = "frames"
+# Effort, velocity and prismatic range written by `arm_to_urdf` where the arm gives none
+# (URDF requires them on revolute and prismatic joints): large enough never to bind.
+UNLIMITED = 1e6
 
 
 @dataclass(frozen=True)
@@ -78,7 +55,7 @@ class UrdfImport:
     chain: UrdfChain
 
 
-# --- parsing and topology ---------------------------------------------------------------------
+# --- parsing and the chain --------------------------------------------------------------------
 
 
 def _identifier(name: str, taken: set[str]) -> str:
@@ -98,194 +75,116 @@ def _identifier(name: str, taken: set[str]) -> str:
     return out
 
 
-def _parse(path: Path) -> Any:
-    """The yourdfpy Robot of a file, or ArmError naming the file."""
+def _parse(path: Path) -> Robot:
+    """The chain elements of a file (`derive.urdf_xml`), or ArmError naming the file."""
     if not path.is_file():
         raise ArmError([f"{path}: file not found"])
-    try:  # lazy: yourdfpy (with trimesh) takes ~0.8 s to import; only URDF reading needs it
-        import yourdfpy
-    except ImportError:  # pragma: no cover - a dependency of the package
-        raise ArmError([f"{path}: reading URDF needs the package yourdfpy "
-                        "(pip install yourdfpy)"]) from None
-    # yourdfpy falls back to a recovering parser on broken XML; a truncated file must be an
-    # error, so the XML is checked strictly first (lxml is yourdfpy's own XML library).
-    from lxml import etree  # lazy: comes with yourdfpy, not a dependency of its own
-
-    try:
-        root = etree.parse(str(path)).getroot()
-    except (etree.XMLSyntaxError, OSError) as exc:
-        raise ArmError([f"{path}: not a readable URDF file: {exc}"]) from None
-    if root.tag != "robot":
-        raise ArmError([f"{path}: not a readable URDF file: the root element is <{root.tag}>, "
-                        "expected <robot>"])
-    try:
-        urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
-                                  build_collision_scene_graph=False,
-                                  load_collision_meshes=False)
-    except Exception as exc:  # lxml / float parsing errors of a malformed file
-        raise ArmError([f"{path}: not a readable URDF file: {type(exc).__name__}: {exc}"]) \
-            from None
-    return urdf.robot
+    return read_robot(path)
 
 
-def _origin(m: Any) -> np.ndarray:
-    return np.eye(4) if m is None else np.asarray(m, float)
-
-
-def _check_joints(robot: Any, src: str) -> list[str]:
-    """Joint types, mimic tags and link references."""
-    problems = []
-    links = {link.name for link in robot.links}
-    for j in robot.joints:
-        where = f'{src}: joint "{j.name}"'
-        if j.type not in MOVING and j.type != "fixed":
-            problems.append(f"{where}: unsupported joint type {j.type!r} (supported: revolute, "
-                            "continuous, prismatic, and fixed joints, which are merged)")
-        if j.mimic is not None:
-            problems.append(f"{where}: mimic joints are not supported (a mimic joint is not "
-                            "an independent degree of freedom)")
-        for role, name in (("parent", j.parent), ("child", j.child)):
-            if name not in links:
-                problems.append(f'{where}: {role} link "{name}" is not defined')
-        if j.type in MOVING:
-            axis = np.asarray(j.axis, float)
-            if not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < GEOM_TOL:
-                problems.append(f"{where}: axis {axis.tolist()} must be a non-zero vector")
-        if not np.all(np.isfinite(_origin(j.origin))):
-            problems.append(f"{where}: origin must be finite")
-    return problems
-
-
-def _tree(robot: Any, src: str) -> tuple[str, dict[str, list[Any]]]:
-    """(root link, children map link -> child joints); refuses closed chains and forests."""
-    parent_of: dict[str, Any] = {}
-    problems = []
-    for j in robot.joints:
-        if j.child in parent_of:
-            problems.append(f'{src}: link "{j.child}" is the child of joints '
-                            f'"{parent_of[j.child].name}" and "{j.name}": closed chains are '
-                            "not supported (a URDF must be a tree)")
-        parent_of[j.child] = j
-    roots = [link.name for link in robot.links if link.name not in parent_of]
-    if problems:
-        raise ArmError(problems)
-    if len(roots) != 1:
-        what = "no root link (the joints form a loop)" if not roots else \
-            f"{len(roots)} root links ({', '.join(roots)}): the links must form one tree"
-        raise ArmError([f"{src}: {what}"])
-    children: dict[str, list[Any]] = {link.name: [] for link in robot.links}
-    for j in robot.joints:
-        children[j.parent].append(j)
-    # A loop not touching the root leaves links unreachable from it.
-    seen, stack = set(), [roots[0]]
-    while stack:
-        link = stack.pop()
-        seen.add(link)
-        stack.extend(j.child for j in children[link])
-    lost = sorted(set(children) - seen)
-    if lost:
-        raise ArmError([f"{src}: links {', '.join(lost)} are not connected to the root "
-                        f'"{roots[0]}" (a loop of joints): closed chains are not supported'])
-    return roots[0], children
-
-
-def _has_moving(link: str, children: dict[str, list[Any]]) -> bool:
-    stack = [link]
-    while stack:
-        here = stack.pop()
-        for j in children[here]:
-            if j.type in MOVING:
-                return True
-            stack.append(j.child)
-    return False
-
-
-def _inertial(link: Any, pose: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(mass, com, inertia about the com) of one link in the root frame (zero if none)."""
+def _inertial(link: object, pose: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(mass, com, inertia about the com) of one link in the frame ``pose`` is given in."""
     inertial = link.inertial
     if inertial is None or not inertial.mass:
         return 0.0, pose[:3, 3].copy(), np.zeros((3, 3))
-    t = pose @ _origin(inertial.origin)
-    inertia = np.zeros((3, 3)) if inertial.inertia is None else np.asarray(inertial.inertia, float)
+    t = pose @ inertial.origin
     rot = t[:3, :3]
-    return float(inertial.mass), t[:3, 3].copy(), rot @ inertia @ rot.T
+    return float(inertial.mass), t[:3, 3].copy(), rot @ inertial.inertia @ rot.T
 
 
-def combine(parts: Sequence[tuple[float, np.ndarray, np.ndarray]]
-            ) -> tuple[float, np.ndarray, np.ndarray]:
-    """Mass, com and inertia about the com of rigidly joined parts (parallel-axis theorem)."""
-    mass = sum(m for m, _, _ in parts)
-    if mass <= 0:
-        return 0.0, parts[0][1], np.zeros((3, 3))
-    com = sum(m * c for m, c, _ in parts) / mass
-    inertia = np.zeros((3, 3))
-    for m, c, i in parts:
-        r = c - com
-        inertia += i + m * ((r @ r) * np.eye(3) - np.outer(r, r))
-    return mass, com, 0.5 * (inertia + inertia.T)
+def _chain_joint(j: object, origin: np.ndarray, root_pose: np.ndarray) -> ChainJoint:
+    """A chain joint from its URDF joint, origin in the previous body and root pose."""
+    local = np.asarray(j.axis, float) / np.linalg.norm(j.axis)
+    axis = root_pose[:3, :3] @ local
+    lim, limits = j.limit, None
+    if j.type != "continuous" and lim is not None and lim.lower is not None \
+            and lim.upper is not None and lim.lower < lim.upper:
+        limits = (float(lim.lower), float(lim.upper))
+    return ChainJoint(j.name, MOVING[j.type], tuple(float(v) for v in root_pose[:3, 3]),
+                      tuple(float(v) for v in axis / np.linalg.norm(axis)), limits,
+                      origin=origin, local_axis=tuple(float(v) for v in local),
+                      effort=None if lim is None or not lim.effort else float(lim.effort),
+                      velocity=None if lim is None or not lim.velocity else float(lim.velocity))
 
 
-def chain_of(robot: Any, source: str) -> UrdfChain:
-    """The serial chain of moving joints of a parsed URDF robot, bodies merged across fixed
-    joints, at q = 0 in the root frame; ArmError for what is not a serial chain."""
-    problems = _check_joints(robot, source)
-    if problems:
-        raise ArmError(problems)
-    root, children = _tree(robot, source)
+def chain_of(robot: Robot, source: str, *, tip: str | None = None, base: str | None = None,
+             lock: Mapping[str, float | None] | None = None) -> UrdfChain:
+    """The selected serial chain of a parsed URDF robot (`derive.urdf_chain`), every other
+    link merged into its bodies; ArmError for what is not a serial chain."""
+    root, chain, values = select(robot, source, tip, base, dict(lock or {}))
+    on_chain = {j.name: i for i, j in enumerate(chain, start=1)}
     link_by_name = {link.name: link for link in robot.links}
-    joints: list[ChainJoint] = []
-    members: list[list[str]] = [[]]  # members[0]: the base (dropped); members[i]: body i
-    parts: list[list[tuple]] = [[]]
-    # Walk the tree from the root: a fixed joint keeps the current body, a moving joint
-    # starts the next one. The branch check keeps that walk a single path of moving joints.
+    children: dict[str, list] = {link.name: [] for link in robot.links}
+    for j in robot.joints:
+        children[j.parent].append(j)
+    joints: list[ChainJoint | None] = [None] * len(chain)
+    members: list[list[str]] = [[] for _ in range(len(chain) + 1)]
+    parts: list[list[tuple]] = [[] for _ in range(len(chain) + 1)]
+    frames = [np.eye(4)] * (len(chain) + 1)  # body frames in the root frame at q = 0
+    # Walk the tree from the root with each link's pose in its body's frame: a chain joint
+    # starts its body (the joint's child frame), any other joint keeps the current body.
     stack: list[tuple[str, np.ndarray, int]] = [(root, np.eye(4), 0)]
     while stack:
         link, pose, body = stack.pop()
         members[body].append(link)
         parts[body].append(_inertial(link_by_name[link], pose))
-        moving_kids = [j for j in children[link]
-                       if j.type in MOVING or _has_moving(j.child, children)]
-        if len(moving_kids) > 1:
-            names = ", ".join(f'"{j.name}"' for j in moving_kids)
-            raise ArmError([f'{source}: link "{link}" branches into joints {names} that each '
-                            "lead to moving joints: only serial chains are supported"])
         for j in children[link]:
-            child_pose = pose @ _origin(j.origin)
-            if j.type in MOVING:
-                axis = unit(child_pose[:3, :3] @ np.asarray(j.axis, float))
-                lim = j.limit
-                limits = None
-                if j.type != "continuous" and lim is not None and lim.lower is not None \
-                        and lim.upper is not None:
-                    limits = (float(lim.lower), float(lim.upper))
-                joints.append(ChainJoint(j.name, MOVING[j.type],
-                                         tuple(float(v) for v in child_pose[:3, 3]),
-                                         tuple(float(v) for v in axis), limits))
-                members.append([])
-                parts.append([])
-                stack.append((j.child, child_pose, len(joints)))
+            if j.name in on_chain:
+                i = on_chain[j.name]
+                origin = pose @ j.origin
+                frames[i] = frames[body] @ origin
+                joints[i - 1] = _chain_joint(j, origin, frames[i])
+                stack.append((j.child, np.eye(4), i))
             else:
-                stack.append((j.child, child_pose, body))
-    if not joints:
-        raise ArmError([f"{source}: no revolute, continuous or prismatic joint: nothing moves"])
+                stack.append((j.child, pose @ j.origin @ motion(j, values.get(j.name, 0.0)),
+                              body))
     bodies = []
-    for i, joint in enumerate(joints, start=1):
+    for i in range(1, len(chain) + 1):
         mass, com, inertia = combine(parts[i])
-        if mass <= 0:
-            raise ArmError([f'{source}: joint "{joint.name}" moves links '
-                            f"{', '.join(members[i])} with no mass (no <inertial> with mass "
-                            "> 0): the dynamics need a positive mass on every moving body"])
+        rot, origin = frames[i][:3, :3], frames[i][:3, 3]
         bodies.append(Body(members[i][0], tuple(members[i]), mass,
-                           tuple(float(v) for v in com),
-                           tuple(tuple(float(v) for v in row) for row in inertia)))
-    return UrdfChain(str(robot.name), tuple(joints), tuple(bodies))
+                           tuple(float(v) for v in rot @ com + origin),
+                           tuple(tuple(float(v) for v in row) for row in rot @ inertia @ rot.T),
+                           frame_com=tuple(float(v) for v in com),
+                           frame_inertia=tuple(tuple(float(v) for v in row) for row in inertia)))
+    return UrdfChain(str(robot.name), tuple(joints), tuple(bodies),
+                     tuple(sorted(values.items())))
 
 
-def chain_to_mapping(chain: UrdfChain, gravity: Sequence[float] = DEFAULT_GRAVITY) -> dict:
-    """The derive arm mapping (kind "dh") of a chain; gravity given in the URDF root frame."""
-    frames = dh_frames([j.point for j in chain.joints], [j.axis for j in chain.joints])
+def _names(chain: UrdfChain) -> tuple[list[str], list[str]]:
     taken_links: set[str] = set()
     taken_joints: set[str] = set()
+    return ([_identifier(b.name, taken_links) for b in chain.bodies],
+            [_identifier(j.name, taken_joints) for j in chain.joints])
+
+
+def _limit_fields(joint: ChainJoint) -> dict:
+    out: dict = {} if joint.limits is None else {"range": list(joint.limits)}
+    out.update({k: v for k, v in (("effort", joint.effort), ("velocity", joint.velocity))
+                if v is not None})
+    return out
+
+
+def _frames_links(chain: UrdfChain) -> list[dict]:
+    """The links of a chain in URDF form (kind "frames")."""
+    link_names, joint_names = _names(chain)
+    links = []
+    for joint, body, lname, jname in zip(chain.joints, chain.bodies, link_names, joint_names,
+                                         strict=True):
+        inertia = np.asarray(body.frame_inertia)
+        links.append({
+            "joint": joint.joint, "xyz": [float(v) for v in joint.origin[:3, 3]],
+            "rpy": [float(v) for v in matrix_rpy(joint.origin[:3, :3])],
+            "axis": list(joint.local_axis), "mass": body.mass, "com": list(body.frame_com),
+            "inertia": [[float(v) for v in row] for row in 0.5 * (inertia + inertia.T)],
+            "name": lname, "joint_name": jname, **_limit_fields(joint)})
+    return links
+
+
+def _dh_links(chain: UrdfChain) -> tuple[list[dict], np.ndarray]:
+    """The links of a chain in standard DH form, and the DH base rotation (`derive.dh`)."""
+    frames = dh_frames([j.point for j in chain.joints], [j.axis for j in chain.joints])
+    link_names, joint_names = _names(chain)
     links = []
     for i, (joint, body) in enumerate(zip(chain.joints, chain.bodies, strict=True)):
         a, alpha, d, theta = frames.params[i]
@@ -298,40 +197,66 @@ def chain_to_mapping(chain: UrdfChain, gravity: Sequence[float] = DEFAULT_GRAVIT
             "joint": joint.joint, "a": a, "alpha": alpha, "d": d, "theta": theta,
             "mass": body.mass, "com": [float(v) for v in com],
             "inertia": [[float(v) for v in row] for row in inertia],
-            "name": _identifier(body.name, taken_links),
-            "joint_name": _identifier(joint.name, taken_joints),
-        })
-    g0 = clean(frames.rotations[0].T @ np.asarray(gravity, float))
-    out = {"kind": "dh", "gravity": [float(v) for v in g0], "links": links}
+            "name": link_names[i], "joint_name": joint_names[i], **_limit_fields(joint)})
+    return links, frames.rotations[0]
+
+
+def chain_to_mapping(chain: UrdfChain, gravity: Sequence[float] = DEFAULT_GRAVITY,
+                     kind: str = DEFAULT_KIND) -> dict:
+    """The derive arm mapping of a chain (``kind`` "frames" or "dh"); gravity given in the
+    URDF root frame."""
+    if kind == "dh":
+        links, base = _dh_links(chain)
+        g0 = clean(base.T @ np.asarray(gravity, float))
+    else:
+        links, g0 = _frames_links(chain), np.asarray(gravity, float)
+    out = {"kind": kind, "gravity": [float(v) for v in g0], "links": links}
     name = re.sub(r"\W", "_", chain.name)
     if name and name.isidentifier():
         out["name"] = name
     return out
 
 
-def read_urdf(path: str | Path, gravity: Sequence[float] = DEFAULT_GRAVITY) -> UrdfImport:
-    """Parse a URDF serial chain: the Arm (standard DH), joint limits and the parsed chain.
+def read_urdf(path: str | Path, gravity: Sequence[float] = DEFAULT_GRAVITY, *,
+              tip: str | None = None, base: str | None = None,
+              lock: Mapping[str, float | None] | None = None,
+              kind: str = DEFAULT_KIND) -> UrdfImport:
+    """Parse a URDF serial chain: the Arm, joint limits and the parsed chain.
 
-    ``gravity``: the gravitational acceleration in the URDF root frame (default -9.81 z).
-    Raises ArmError naming the file and the joint or link at fault."""
+    ``gravity``: the gravitational acceleration in the URDF root frame (default -9.81 z);
+    ``tip``, ``base``, ``lock``: the chain's selection (`derive.urdf_chain`); ``kind``:
+    "frames" (the URDF's own frames, default) or "dh". Raises ArmError naming the file and
+    the joint or link at fault."""
     path = Path(path)
     g = np.asarray(gravity, float)
     if g.shape != (3,) or not np.all(np.isfinite(g)):
         raise ArmError([f"gravity must be 3 finite numbers, got {gravity!r}"])
-    chain = chain_of(_parse(path), str(path))
-    arm = arm_from_mapping(chain_to_mapping(chain, g), str(path))
+    if kind not in URDF_KINDS:
+        raise ArmError([f"kind must be one of {', '.join(URDF_KINDS)}, got {kind!r}"])
+    chain = chain_of(_parse(path), str(path), tip=tip, base=base, lock=lock)
+    arm = arm_from_mapping(chain_to_mapping(chain, g, kind), str(path))
     return UrdfImport(arm, tuple(j.limits for j in chain.joints), chain)
 
 
-def load_urdf(path: str | Path, gravity: Sequence[float] = DEFAULT_GRAVITY) -> Arm:
-    """Read a URDF serial chain as a derive Arm (see the module docstring)."""
-    return read_urdf(path, gravity).arm
+def load_urdf(path: str | Path, gravity: Sequence[float] = DEFAULT_GRAVITY, *,
+              tip: str | None = None, base: str | None = None,
+              lock: Mapping[str, float | None] | None = None,
+              kind: str = DEFAULT_KIND) -> Arm:
+    """Read a URDF serial chain as a derive Arm (see `read_urdf` and the module docstring)."""
+    return read_urdf(path, gravity, tip=tip, base=base, lock=lock, kind=kind).arm
 
 
-def load_any(path: str | Path) -> Arm:
-    """An arm file by its suffix: ``.urdf`` through `load_urdf`, anything else as TOML."""
+def load_any(path: str | Path, *, tip: str | None = None, base: str | None = None,
+             lock: Mapping[str, float | None] | None = None) -> Arm:
+    """An arm file by its suffix: ``.urdf`` through `load_urdf` (with the chain selection),
+    anything else as TOML (whose chain is written out, so a selection is refused)."""
     path = Path(path)
-    return load_urdf(path) if path.suffix.lower() == ".urdf" else load_arm(path)
+    if path.suffix.lower() == ".urdf":
+        return load_urdf(path, tip=tip, base=base, lock=lock)
+    if tip is not None or base is not None or lock:
+        raise ArmError([f"{path}: tip, base and lock select a chain of a URDF file; an arm "
+                        "TOML file is one chain already"])
+    return load_arm(path)
 
 
 # --- export: a derive Arm as URDF -------------------------------------------------------------
@@ -369,6 +294,12 @@ def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + k + k @ k / (1 + c)
 
 
+def _pose(xyz: Sequence[float], rpy: Sequence[float]) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3], t[:3, 3] = rpy_matrix(rpy), xyz
+    return t
+
+
 def _xyz_rpy(t: np.ndarray) -> str:
     xyz = " ".join(repr(float(v) + 0.0) for v in t[:3, 3])
     rpy = " ".join(repr(float(v) + 0.0) for v in matrix_rpy(t[:3, :3]))
@@ -376,7 +307,8 @@ def _xyz_rpy(t: np.ndarray) -> str:
 
 
 def arm_to_urdf(arm: Arm, limits: Sequence[tuple[float, float] | None] | None = None) -> str:
-    """URDF text of a derive Arm (planar or DH). Loading it with `load_urdf` (default
+    """URDF text of a derive Arm (planar, DH or frames; ``limits`` default to the links'
+    ``range``). Loading it with `load_urdf` (default
     gravity -9.81 z) gives the same dynamics: a fixed joint from a ``world`` link turns the
     arm's base so that its gravity points along -z.
 
@@ -396,30 +328,39 @@ def arm_to_urdf(arm: Arm, limits: Sequence[tuple[float, float] | None] | None = 
              f'<child link="base"/>{_xyz_rpy(base)}</joint>']
     previous, fixed_part = "base", np.eye(4)
     for i, raw in enumerate(arm.links):
-        link = _as_dh(raw)
-        lname = link.name or f"link{i + 1}"
-        jname = link.joint_name or f"joint{i + 1}"
-        # Revolute: A_i = Rot_z(q) A_i(0); prismatic: Trans_z(d + q) = Trans_z(q) Trans_z(d)
-        # commutes with Rot_z(theta), so A_i = Trans_z(q) A_i(0). Either way: motion first.
-        a_fixed = _dh_matrix(link.a, link.alpha, link.d, link.theta)
-        inertial = a_fixed.copy()
-        inertial[:3, 3] = a_fixed[:3, :3] @ np.asarray(link.com) + a_fixed[:3, 3]
+        lname = raw.name or f"link{i + 1}"
+        jname = raw.joint_name or f"joint{i + 1}"
+        lim = limits[i] if limits is not None else raw.range
+        if isinstance(raw, FrameLink):
+            joint_origin, axis = _pose(raw.xyz, raw.rpy), raw.axis
+            inertial = _pose(raw.com, (0.0, 0.0, 0.0))
+            link, a_fixed = raw, None
+        else:
+            # Revolute: A_i = Rot_z(q) A_i(0); prismatic: Trans_z(d + q) = Trans_z(q)
+            # Trans_z(d) commutes with Rot_z(theta), so A_i = Trans_z(q) A_i(0): motion first.
+            link = _as_dh(raw)
+            a_fixed = _dh_matrix(link.a, link.alpha, link.d, link.theta)
+            inertial = a_fixed.copy()
+            inertial[:3, 3] = a_fixed[:3, :3] @ np.asarray(link.com) + a_fixed[:3, 3]
+            joint_origin, axis = fixed_part, (0.0, 0.0, 1.0)
         inertia = link.inertia
-        limit = ""
-        lim = limits[i] if limits is not None else None
-        if lim is not None:
-            limit = f'<limit lower="{lim[0]!r}" upper="{lim[1]!r}" effort="1e6" velocity="1e6"/>'
-        elif link.joint == "prismatic":
-            limit = '<limit lower="-1e6" upper="1e6" effort="1e6" velocity="1e6"/>'
+        effort = raw.effort if raw.effort is not None else UNLIMITED
+        velocity = raw.velocity if raw.velocity is not None else UNLIMITED
+        if lim is None and link.joint == "prismatic":
+            lim = (-UNLIMITED, UNLIMITED)
+        limit = "" if lim is None else (f'<limit lower="{lim[0]!r}" upper="{lim[1]!r}" '
+                                        f'effort="{effort!r}" velocity="{velocity!r}"/>')
         jtype = "prismatic" if link.joint == "prismatic" else \
             ("revolute" if lim is not None else "continuous")
+        axis_text = " ".join(repr(float(v)) for v in axis)
         lines += [
             f'  <link name="{lname}"><inertial>{_xyz_rpy(inertial)}<mass value="{link.mass!r}"/>'
             f'<inertia ixx="{inertia[0][0]!r}" ixy="{inertia[0][1]!r}" ixz="{inertia[0][2]!r}" '
             f'iyy="{inertia[1][1]!r}" iyz="{inertia[1][2]!r}" izz="{inertia[2][2]!r}"/>'
             "</inertial></link>",
             f'  <joint name="{jname}" type="{jtype}"><parent link="{previous}"/>'
-            f'<child link="{lname}"/>{_xyz_rpy(fixed_part)}<axis xyz="0 0 1"/>{limit}</joint>',
+            f'<child link="{lname}"/>{_xyz_rpy(joint_origin)}<axis xyz="{axis_text}"/>{limit}'
+            "</joint>",
         ]
         previous, fixed_part = lname, a_fixed
     lines.append("</robot>")

@@ -43,7 +43,7 @@ from rmfc_codegen.compile import (
     simulation_flags,
 )
 from rmfc_codegen.generate import GeneratedModel, generate
-from rmfc_codegen.run_plan import Plan
+from rmfc_codegen.run_plan import Plan, TauAccumulator, TauRun
 
 # Steps per cffi call of the driver (about 0.1 s at n = 2): the progress bar's resolution.
 DRIVER_CHUNK_STEPS = 2000
@@ -109,7 +109,7 @@ def run_driver(cl: object, plan: Plan, progress: bool) -> tuple[np.ndarray, np.n
     chunk = max(every, (DRIVER_CHUNK_STEPS // every) * every)
     done = 0
     with tqdm(total=plan.steps, unit="step", disable=not progress, delay=2.0,
-              desc="simulate (driver)") as bar:
+              desc=f"{plan.label} (driver)") as bar:
         while done < plan.steps:
             count = min(chunk, plan.steps - done)
             row = done // every
@@ -124,6 +124,46 @@ def run_driver(cl: object, plan: Plan, progress: bool) -> tuple[np.ndarray, np.n
             done += count
             bar.update(count)
     return out.T.copy(), x, float(st.box_max[0])
+
+
+def run_driver_tau(cl: object, plan: Plan, every_step: bool = False,
+                   progress: bool = False) -> TauRun:
+    """Backend "driver" with tau's statistics (`run_plan.TauRun`): `<p>_drive` records every
+    step (the same x, bit for bit: a record only reads it), each chunk reduced to one
+    record per output period and tau's per-period mean, min, max and total variation
+    (`run_plan.TauAccumulator`). Costs one [tau; ghat] evaluation per step."""
+    cm = compiled_closed_loop(cl)
+    lib, prefix = cm.lib, cm.model.prefix
+    drive = getattr(lib, f"{prefix}_drive")
+    width = int(getattr(lib, f"{prefix}_record_width")())
+    every, n = plan.output_every, width // 7
+    x = np.array(plan.x0, dtype=float)
+    noise = np.ascontiguousarray(plan.noise, dtype=float)
+    theta0 = np.ascontiguousarray(plan.theta0, dtype=float)
+    (bv0,) = cm.call("box", x)
+    box_max = np.array([float(bv0[0])])
+    work = np.zeros(int(getattr(lib, f"{prefix}_drive_work_size")()))
+    iwork = np.zeros(int(getattr(lib, f"{prefix}_drive_iwork_size")()), dtype=cm.int_dtype)
+    chunk = max(every, (DRIVER_CHUNK_STEPS // every) * every)
+    buf = np.zeros((chunk, width))
+    records, acc, done = [], TauAccumulator(n, every, every_step), 0
+    ci = cm.model.casadi_int
+    with tqdm(total=plan.steps, unit="step", disable=not progress, delay=2.0,
+              desc=f"{plan.label} (driver)") as bar:
+        while done < plan.steps:
+            count = min(chunk, plan.steps - done)
+            written = drive(
+                cm.ptr(x), plan.t0, plan.step, done, count, cm.ptr(noise), noise.shape[0],
+                plan.steps_per_noise, cm.ptr(theta0), 1, 0, cm.ptr(buf), cm.ptr(box_max),
+                cm.ptr(work), cm.ptr(iwork, f"{ci} *"),
+            )
+            if written != count:
+                raise RuntimeError(f"{prefix}_drive failed at step {done} (returned {written})")
+            records.append(buf[:count:every].copy())
+            acc.add(buf[:count, 5 * n : 6 * n])
+            done += count
+            bar.update(count)
+    return acc.run(np.vstack(records).T.copy(), x, float(box_max[0]))
 
 
 def _integrator_step(cm: CompiledModel, step: float) -> ca.Function:
@@ -209,7 +249,7 @@ def run_integrator(
     records = []
     done = 0
     with tqdm(total=plan.steps, unit="step", disable=not progress, delay=2.0,
-              desc="simulate (integrator)") as bar:
+              desc=f"{plan.label} (integrator)") as bar:
         while done < intervals:
             count = min(per_chunk, intervals - done)
             key = (plan.step, every, count)

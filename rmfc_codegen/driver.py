@@ -20,7 +20,8 @@ import jinja2
 
 from rmfc_codegen.c_model import FunctionSpec, Layout
 
-_TEMPLATES = jinja2.Environment(
+# The C templates (templates/*.c.j2) of the generated loops, this module's and ROS2's.
+TEMPLATES = jinja2.Environment(
     loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"),
     autoescape=False,  # C, not HTML
     undefined=jinja2.StrictUndefined,
@@ -71,7 +72,7 @@ def driver_source(prefix: str, specs: Mapping[str, FunctionSpec], lay: Layout) -
         pos += b - a
     sources = [("x", lay.q[0]), ("x", lay.qd[0]), ("x", lay.qM[0]), ("x", lay.qdM[0]),
                ("x", lay.vartheta[0]), ("y", 0), ("y", n)]  # RECORD_FIELDS
-    return _TEMPLATES.get_template("driver.c.j2").render(
+    return TEMPLATES.get_template("driver.c.j2").render(
         P=prefix,
         n=n,
         n_nz=2 * n,

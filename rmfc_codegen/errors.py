@@ -44,3 +44,8 @@ class ExperimentError(RmfcError):
 
 class ExportOptionsError(RmfcError):
     """An export option out of its bounds (`export`): prefix, precision, sample time."""
+
+
+class CampaignError(RmfcError):
+    """A campaign spec that cannot run as written (`experiments.campaign`): an unknown field,
+    a value out of its bound, an axis that does not fit the sampling."""

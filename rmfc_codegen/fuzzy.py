@@ -74,12 +74,17 @@ def rule_base(config: RMFCConfig) -> RuleBase:
     return RuleBase(kind=config.rule_base, inputs=inputs, label_counts=counts)
 
 
-def membership(x: ca.MX, labels: Labels) -> ca.MX:
+def membership(x: ca.MX, labels: Labels, min_exponent: float | None = None) -> ca.MX:
     """Membership degrees of scalar input x in each of its K labels, a K-vector
-    `exp(-(x - m)^2 / a)` (eq. 4)."""
+    `exp(-(x - m)^2 / a)` (eq. 4). `min_exponent`: the exponent is first raised to at least
+    this (fmax), so that exp never underflows (rmfc_codegen.export.step.floored_membership);
+    None: eq. 4 as it stands."""
     m = ca.DM(list(labels.centres))
     a = ca.DM(list(labels.widths))
-    return ca.exp(-((x - m) ** 2) / a)
+    exponent = -((x - m) ** 2) / a
+    if min_exponent is not None:
+        exponent = ca.fmax(exponent, min_exponent)
+    return ca.exp(exponent)
 
 
 def kron_vectors(vectors: Sequence[ca.MX]) -> ca.MX:

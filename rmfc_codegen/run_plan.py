@@ -49,6 +49,7 @@ class Plan:
     theta0: np.ndarray
     x0: np.ndarray
     t0: float
+    label: str = "simulate"  # what the progress bar calls the run (the scenario's name)
 
 
 def make_plan(
@@ -112,3 +113,50 @@ def make_plan(
     return Plan(
         steps, float(step), int(output_every), steps_per_noise, noise, theta0, x0, float(t0)
     )
+
+
+@dataclass(frozen=True)
+class TauRun:
+    """What a run with tau's statistics gives `simulate`: records (7n x K-1), x_final,
+    box_violation_max; tau of eq. 15 at every step's start reduced over each output period,
+    tau_mean / tau_min / tau_max (n x K-1), and over the whole run, tau_tv (n,), the total
+    variation sum_k |tau_k+1 - tau_k|; with every_step, tau_steps (n x steps)."""
+
+    records: np.ndarray
+    x_final: np.ndarray
+    box_violation_max: float
+    tau_mean: np.ndarray
+    tau_min: np.ndarray
+    tau_max: np.ndarray
+    tau_tv: np.ndarray
+    tau_steps: np.ndarray | None
+
+
+class TauAccumulator:
+    """tau's statistics from chunks of every step's tau (rows: steps, a whole number of
+    output periods of `every` steps per chunk), without holding every step unless asked."""
+
+    def __init__(self, n: int, every: int, every_step: bool) -> None:
+        self.every, self.every_step = every, every_step
+        self.parts: list[list[np.ndarray]] = [[], [], [], []]  # mean, min, max, steps
+        self.tv = np.zeros(n)
+        self.last: np.ndarray | None = None
+
+    def add(self, taus: np.ndarray) -> None:
+        """One chunk (steps x n)."""
+        taus = np.asarray(taus, dtype=float)
+        per = taus.reshape(-1, self.every, taus.shape[1])
+        self.parts[0].append(per.mean(axis=1))
+        self.parts[1].append(per.min(axis=1))
+        self.parts[2].append(per.max(axis=1))
+        if self.every_step:
+            self.parts[3].append(taus.copy())
+        joined = taus if self.last is None else np.vstack([self.last[None, :], taus])
+        self.tv += np.abs(np.diff(joined, axis=0)).sum(axis=0)
+        self.last = taus[-1].copy()
+
+    def run(self, records: np.ndarray, x_final: np.ndarray, box_max: float) -> TauRun:
+        """The TauRun of the chunks added so far."""
+        mean, lo, hi = (np.vstack(p).T for p in self.parts[:3])
+        steps = np.vstack(self.parts[3]).T if self.every_step else None
+        return TauRun(records, x_final, box_max, mean, lo, hi, self.tv.copy(), steps)

@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
 from tqdm import tqdm
 
-from rmfc_codegen.backends import run_driver, run_integrator
+from rmfc_codegen import stiff
+from rmfc_codegen.backends import run_driver, run_driver_tau, run_integrator
 from rmfc_codegen.build import ClosedLoop
 from rmfc_codegen.run_plan import Plan, make_noise_samples, make_plan
 
@@ -36,6 +37,7 @@ __all__ = [
     "BACKENDS",
     "CHUNK_DOUBLES",
     "CHUNK_STEPS",
+    "METHODS",
     "Plan",
     "Trajectory",
     "make_noise_samples",  # (rmfc_codegen.run_plan)
@@ -66,6 +68,15 @@ class Trajectory:
     box_violation_max: float
     theta_final: np.ndarray  # (n(2N+1),)
     x_final: np.ndarray  # (n_x,)
+    # with tau's statistics (method "ros2", or tau_stats; else None): tau of eq. 15 over
+    # each output period [t_k, t_k+1) from every step's start, (K-1 x n): its mean, min and
+    # max; its total variation over the run (n,); with tau_every_step, tau at every step
+    # (steps x n)
+    tau_mean: np.ndarray | None = None
+    tau_min: np.ndarray | None = None
+    tau_max: np.ndarray | None = None
+    tau_tv: np.ndarray | None = None
+    tau_steps: np.ndarray | None = None
 
 
 # --- VM backend ----------------------------------------------------------------------------
@@ -159,7 +170,7 @@ def _run_vm(cl: ClosedLoop, plan: Plan, progress: bool) -> tuple[np.ndarray, np.
     records = []
     done = 0
     with tqdm(
-        total=plan.steps, unit="step", disable=not progress, delay=2.0, desc="simulate"
+        total=plan.steps, unit="step", disable=not progress, delay=2.0, desc=f"{plan.label} (vm)"
     ) as bar:
         while done < intervals:
             count = min(per_chunk, intervals - done)
@@ -184,6 +195,10 @@ BACKENDS: dict[str, Callable[[ClosedLoop, Plan, bool], tuple[np.ndarray, np.ndar
     "integrator": run_integrator,
     "driver": run_driver,
 }
+# Integration methods: classical RK4 (every backend above) and ROS2, linearly implicit in the
+# stiff tanh layer (rmfc_codegen.stiff: "vm", or its own compiled loop for "driver").
+METHODS = ("rk4", "ros2")
+_ROS2_BACKENDS = {"vm": stiff.run_vm, "driver": stiff.run_compiled}
 
 
 def simulate(
@@ -198,21 +213,51 @@ def simulate(
     backend: str = "vm",
     output_every: int = 1,
     progress: bool = True,
+    method: str = "rk4",
+    plant: object | None = None,
+    tau_every_step: bool = False,
+    tau_stats: bool = False,
+    label: str = "simulate",
 ) -> Trajectory:
-    """Integrate the closed loop from x0 over [t0, t0 + horizon] with fixed RK4 steps.
+    """Integrate the closed loop from x0 over [t0, t0 + horizon] with fixed steps of `method`.
 
     noise_samples: (M x 2n), row k = [n_p, n_v] held on t0 + [k P, (k+1) P),
     P = config.noise.period
     (a whole multiple of step); default: drawn from config.noise (seeded) when noise is
     enabled, zeros otherwise. theta0: the sigma-modification's anchor (rhs input p); default
     the theta part of x0. t0: start time (to continue a run from its x_final).
-    Raises ValueError naming the bad argument.
+    method: one of METHODS; "ros2" needs the closed loop's `plant` (its d qdd / d tau enters
+    the stiff Jacobian) and always fills the Trajectory's tau statistics (tau_mean, tau_min,
+    tau_max, tau_tv; tau_steps with `tau_every_step`); "rk4" fills them with `tau_stats` or
+    `tau_every_step` on backend "driver" (one more [tau; ghat] evaluation per step). label:
+    the run's name on the progress bar. Raises ValueError naming the bad argument.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend = {backend!r}: must be one of {sorted(BACKENDS)}")
+    if method not in METHODS:
+        raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
     cl = closed_loop
-    plan = make_plan(cl, x0, horizon, step, noise_samples, theta0, output_every, t0)
-    records, x_final, bv_max = BACKENDS[backend](cl, plan, progress)
+    plan = replace(make_plan(cl, x0, horizon, step, noise_samples, theta0, output_every, t0),
+                   label=label)
+    run = None
+    if method == "ros2":
+        if backend not in _ROS2_BACKENDS or plant is None:
+            raise ValueError(f"method = 'ros2' needs backend in {sorted(_ROS2_BACKENDS)} "
+                             f"(got {backend!r}) and the plant (got {plant!r})")
+        run = _ROS2_BACKENDS[backend](cl, plant, plan, tau_every_step)
+    elif tau_stats or tau_every_step:
+        if backend != "driver":
+            raise ValueError(f"tau_stats with method 'rk4' needs backend 'driver' "
+                             f"(got {backend!r})")
+        run = run_driver_tau(cl, plan, tau_every_step, progress)
+    extra: dict = {}
+    if run is not None:
+        records, x_final, bv_max = run.records, run.x_final, run.box_violation_max
+        extra = {"tau_mean": run.tau_mean.T, "tau_min": run.tau_min.T,
+                 "tau_max": run.tau_max.T, "tau_tv": run.tau_tv,
+                 "tau_steps": None if run.tau_steps is None else run.tau_steps.T}
+    else:
+        records, x_final, bv_max = BACKENDS[backend](cl, plan, progress)
     last_noise = plan.noise[min(plan.steps // plan.steps_per_noise, plan.noise.shape[0] - 1)]
     final = np.asarray(
         _record_fn(cl)(x_final, plan.t0 + plan.steps * plan.step, last_noise, plan.theta0)
@@ -233,4 +278,5 @@ def simulate(
         box_violation_max=bv_max,
         theta_final=x_final[cl.theta].copy(),
         x_final=x_final,
+        **extra,
     )

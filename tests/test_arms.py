@@ -216,7 +216,8 @@ def test_simulate_command_on_a_urdf_writes_paper_outputs(capsys: pytest.CaptureF
                  "--out", str(out), "--backend", backend()])
     assert code == 0
     text = capsys.readouterr().out
-    assert "rms 0-2 s" in text and "within eps_theta of their box: yes" in text
+    # the first window labelled by the part of it the 0.5 s run covers (issue 15)
+    assert "rms 0-0.5 s" in text and "within eps_theta of their box: yes" in text
     summary = json.loads((out / "summary.json").read_text())
     assert summary[0]["scenario"] == "nominal-clean"
     data = np.load(out / "nominal-clean" / "results.npz")

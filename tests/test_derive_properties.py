@@ -179,9 +179,11 @@ def check_skew(arm, dyn):
         assert np.max(np.abs(hdot - C - C.T)) <= tol
         x = rng.standard_normal(arm.n)
         assert abs(x @ (hdot - 2 * C) @ x) <= tol * (x @ x)
-        # the vector C qd is the matrix times qd (up to rounding of a few n-term sums)
+        # the vector C qd (Newton-Euler recursion) is the matrix (Christoffel symbols) times
+        # qd, up to rounding: both are sums of terms ~ |dH/dq| |qd|^2 ~ |H| |qd|^2
+        scale = (np.max(np.abs(C)) + np.max(np.abs(dyn.mass_matrix(q)))) * np.linalg.norm(qd)
         assert np.allclose(dyn.coriolis(q, qd), C @ qd, rtol=1e-12,
-                           atol=1e-12 * np.max(np.abs(C)) * np.linalg.norm(qd) * arm.n)
+                           atol=1e-12 * scale * (1 + np.linalg.norm(qd)) * arm.n)
 
 
 def check_round_trip_and_paths(arm, dyn):

@@ -175,7 +175,9 @@ def test_top_level_split_finds_functions_and_tables():
 
 def test_generated_packages_match_the_code(packages):
     """generated/ is what the code produces now, byte for byte (RMFC_UPDATE_GOLDEN=1 or
-    `python -m rmfc_codegen.export --update-generated` rewrites it)."""
+    `python -m rmfc_codegen.export --update-generated` rewrites it). The packages state
+    their Cortex-M4 stack and text only where arm-none-eabi-gcc is installed."""
+    need("arm-none-eabi-gcc")
     if os.environ.get("RMFC_UPDATE_GOLDEN") == "1":
         export.update_generated(GENERATED)
     problems = []
@@ -241,7 +243,9 @@ def test_cli_writes_the_package(tmp_path, capsys):
     )
     assert rc == 0
     names = {p.name for p in tmp_path.iterdir()}
-    assert names == {"ctl.h", "ctl.c", "README.md", "Makefile", "CMakeLists.txt", "example_main.c"}
+    # the package's six files, and the manifest of what this command wrote (cli/common.py)
+    assert names == {"ctl.h", "ctl.c", "README.md", "Makefile", "CMakeLists.txt", "example_main.c",
+                     ".rmfc-manifest.json"}
     assert main(["export-c", str(arm), "--out", str(tmp_path), "--prefix", "../evil"]) == 2
     assert "--prefix" in capsys.readouterr().err
 
@@ -471,6 +475,7 @@ def test_embedded_step_equals_sampled_step(rule_base):
         covered[start : start + length] += 1
     assert np.all(covered == 1)
     gates = set()
+    lower, upper = (np.asarray(b).ravel() for b in export.step.theta_box(controller))
     for z, xbar, t in _state_cases(controller, theta0, np.random.default_rng(7)):
         z1, tau = (np.asarray(v).ravel() for v in reference(z, xbar, t, theta0))
         out = [np.asarray(v).ravel(order="F") for v in embedded.function(z, xbar, t, theta0)]
@@ -479,10 +484,11 @@ def test_embedded_step_equals_sampled_step(rule_base):
             got[start : start + length] = part
         np.testing.assert_array_equal(out[0], tau)
         np.testing.assert_array_equal(got, z1)
+        kept = np.clip(z, lower, upper)  # a joint in its dead zone: only the clamp acts
         gates.add(
             tuple(
                 np.not_equal(
-                    z1[2 * controller.n : -controller.n], z[2 * controller.n : -controller.n]
+                    z1[2 * controller.n : -controller.n], kept[2 * controller.n : -controller.n]
                 )
                 .reshape(controller.n, -1)
                 .any(axis=1)
@@ -540,26 +546,30 @@ def test_closed_loop_float_matches_casadi(packages, paper, casadi_reference):
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
-@pytest.mark.parametrize("where", ["qbar", "qdbar", "t"])
+@pytest.mark.parametrize("where", ["qbar", "qdbar"])
 def test_non_finite_input_is_rejected_untouched(packages, precision, bad, where):
+    """Refused before anything is written: z, k and q_last byte-identical; only the
+    counters of refused samples (rejected, missed) move."""
     ctl = host(packages, precision)
-    q, qd, t = np.array([-1.4, -1.1]), np.array([0.1, 0.2]), 0.0
-    assert ctl.step(t, q, qd)[0] == 0
-    before = ctl.state_bytes()
-    if where == "t":
-        t = bad
-    else:
-        (q if where == "qbar" else qd)[1] = bad
-    status, tau = ctl.step(t, q, qd)
+    q, qd = np.array([-1.4, -1.1]), np.array([0.1, 0.2])
+    assert ctl.step(None, q, qd)[0] == 0
+    before, k, last = ctl.z_bytes(), int(ctl.state.k), list(ctl.state.q_last)
+    (q if where == "qbar" else qd)[1] = bad
+    status, tau = ctl.step(None, q, qd)
     assert status == int(ctl.lib.RMFC_PAPER_ERR_INPUT)
     assert np.all(tau == 0.0)
-    assert ctl.state_bytes() == before
+    assert ctl.z_bytes() == before and int(ctl.state.k) == k and list(ctl.state.q_last) == last
+    assert (int(ctl.state.rejected), int(ctl.state.missed)) == (1, 1)
 
 
 def test_step_that_would_overflow_keeps_the_state(packages, precision):
-    """A finite but absurd measurement makes tau s overflow in the adaptation law: error,
-    safe torque, z untouched; the next good step equals that of an untouched twin."""
+    """A finite but absurd measurement (the gate open, so that it reaches the step) makes
+    tau s overflow in the adaptation law: error, safe torque, z untouched; the next good
+    step equals that of an untouched twin."""
     ctl, twin = host(packages, precision), host(packages, precision)
+    big = (1e300,) * 2 if precision == "double" else (1e38,) * 2
+    for c in (ctl, twin):
+        assert c.set_limits(q_min=tuple(-b for b in big), q_max=big, qd_max=big, dq_max=big) == 0
     q, qd = np.array([-1.4, -1.1]), np.array([0.1, 0.2])
     huge = 1e200 if precision == "double" else 1e30
     z_before = ctl.z().copy()
@@ -588,7 +598,8 @@ def test_sampled_cli_runs_both_controllers(tmp_path, capsys):
     outs = {}
     for controller in ("exported", "casadi"):
         out = tmp_path / controller
-        args = ["sampled", str(arm), "--horizon", "0.2", "--controller", controller]
+        args = ["sampled", str(arm), "--horizon", "0.2", "--controller", controller,
+                "--discretisation", "explicit"]  # (the exported C's step, issue 11)
         assert main([*args, "--out", str(out)]) == 0
         csv = out / "results.csv"
         outs[controller] = np.loadtxt(csv, delimiter=",", skiprows=1)

@@ -1,11 +1,14 @@
 """`rmfc paper`: the paper's four scenarios reproduce (spec Section 7), and the outputs have
 the documented form. The four 20 s runs happen once, in a module fixture, with the default
-(fastest) backend, at twice the default step to halve the time: the criteria hold with wide
-margins at every step from 1 ms to 1/64 ms (docs/open-parameters.md, "Integration step")."""
+(fastest) backend, at 1/16 ms, 16 times the converged default step, to save the time: the
+tracking criteria hold with wide margins at every step from 1 ms to 1/256 ms
+(docs/open-parameters.md, "Integration step"); the torque figures do not (docs/step-study.md)."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -13,9 +16,9 @@ import pytest
 import derive
 from rmfc_codegen import build, simulate
 from rmfc_codegen.cli import main
-from rmfc_codegen.experiments import metrics, presets, runner, writer
+from rmfc_codegen.experiments import metrics, presets, runner, step_study, writer
 
-TEST_STEP = 6.25e-5  # 1/16 ms: a quarter of the default's cost; docs/open-parameters.md
+TEST_STEP = 6.25e-5  # 1/16 ms: 1/16 of the default's cost; docs/open-parameters.md
 
 
 @pytest.fixture(scope="module")
@@ -69,6 +72,12 @@ def test_results_and_figures_written(paper_run):
             assert z["t"][0] == 0.0 and z["t"][-1] == pytest.approx(20.0)
             assert z["q"].shape == (len(z["t"]), 2) and z["theta0"].shape == (2502,)
             assert np.array_equal(z["q"][0], z["qM"][0])  # q(0) = qM(0)
+            # tau over each output period from every step: what an actuator sees
+            lo, mean, hi = z["tau_min"], z["tau_mean"], z["tau_max"]
+            assert mean.shape == (len(z["t"]) - 1, 2) and lo.shape == hi.shape == mean.shape
+            assert np.all(lo <= mean) and np.all(mean <= hi)
+            assert np.all(lo <= z["tau"][:-1]) and np.all(z["tau"][:-1] <= hi)
+            assert z["tau_tv"].shape == (2,) and np.all(z["tau_tv"] > 0)
     for fig in ("fig5_reference.png", "fig6_tracking_clean.png", "fig7_tracking_noise.png"):
         data = (out / fig).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
@@ -118,9 +127,58 @@ def _one_ulp_growth(step: float, horizon: float) -> float:
     return float(np.max(np.abs(np.asarray(runs[0]) - np.asarray(runs[1]))))
 
 
-def test_default_step_keeps_rk4_from_amplifying_rounding():
-    """At the default step, one ulp in q1(0) stays at rounding level over 2 s of the
-    benchmark's scenario; at twice the step RK4 leaves its stability region in the tanh
-    layer (near t = 1.3 s) and the ulp grows by more than seven orders of magnitude."""
-    assert _one_ulp_growth(presets.DEFAULT_STEP, 2.0) < 1e-12
-    assert _one_ulp_growth(2 * presets.DEFAULT_STEP, 2.0) > 1e-9
+def test_rk4_fast_step_keeps_rk4_from_amplifying_rounding():
+    """At RK4's fast step (presets.RK4_FAST_STEP, the campaigns'), one ulp in q1(0) stays at
+    rounding level over 2 s of the benchmark's scenario; at twice the step RK4 leaves its
+    stability region in the tanh layer (near t = 1.3 s) and the ulp grows by more than seven
+    orders of magnitude. (The paper's converged step is 4 times smaller.)"""
+    assert _one_ulp_growth(presets.RK4_FAST_STEP, 2.0) < 1e-12
+    assert _one_ulp_growth(2 * presets.RK4_FAST_STEP, 2.0) > 1e-9
+    assert presets.CONVERGED_STEP < presets.RK4_FAST_STEP
+
+
+def test_relative_change_on_known_numbers():
+    assert step_study.relative_change([1.0, 2.0], [1.0, 2.0]) == 0.0
+    assert step_study.relative_change([1.1, 2.0], [1.0, 2.5]) == pytest.approx(0.2)
+    assert step_study.relative_change([0.0], [0.0]) == 0.0
+
+
+def test_halving_the_default_step_changes_no_figure_by_one_percent():
+    """The converged default (presets.CONVERGED_METHOD at CONVERGED_STEP) over 0-0.5 s of
+    random-clean: halving the step changes the RMS, max |tau| and tau's total variation,
+    both over every step, by < 1 % (docs/step-study.md: all four scenarios over 4 s, all
+    < 0.3 %). The old default, RK4 at 1/64 ms, fails it over 0-0.5 s of nominal-clean
+    (max |tau| of joint 2 changes 4.9 %, the variation 8 %)."""
+    runs = step_study.run_study(("random-clean",), horizon=0.5, halvings=1)
+    assert [r.step for r in runs] == [presets.CONVERGED_STEP, presets.CONVERGED_STEP / 2]
+    changes = step_study.change_rows(runs)
+    assert {key for _, key, _, _ in changes} == {"rms 0-2", "max_tau", "tv_tau"}
+    assert all(c < step_study.STUDY_TOLERANCE for *_, c in changes), changes
+    old = step_study.run_study(("nominal-clean",), step=presets.RK4_FAST_STEP, horizon=0.5,
+                               halvings=1)
+    worst = {key: c for _, key, _, c in step_study.change_rows(old)}
+    assert worst["max_tau"] > 0.03 and worst["tv_tau"] > 0.05, worst
+
+
+def test_parallel_scenarios_give_the_serial_bytes(tmp_path):
+    """`rmfc paper --jobs 2` runs the scenarios in worker processes: the same arrays, bit for
+    bit, and the same summary as `rmfc paper --jobs 1`, each a fresh command as a user runs
+    it (a fresh interpreter: this test process has been through every other test)."""
+    outs = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        subprocess.run([sys.executable, "-m", "rmfc_codegen.cli", "paper", "--out", str(out),
+                        "--scenario", "nominal-noise", "--scenario", "random-clean",
+                        "--horizon", "0.1", "--step", str(presets.RK4_FAST_STEP),
+                        "--method", "rk4", "--jobs", str(jobs), "--quiet"],
+                       check=True, capture_output=True, timeout=600)
+        outs[jobs] = out
+    summary = [json.loads((outs[j] / "summary.json").read_text()) for j in (1, 2)]
+    assert summary[0] == summary[1]
+    assert [s["scenario"] for s in summary[1]] == ["nominal-noise", "random-clean"]
+    for name in ("nominal-noise", "random-clean"):
+        with np.load(outs[1] / name / "results.npz") as a, \
+                np.load(outs[2] / name / "results.npz") as b:
+            assert a.files == b.files
+            for key in a.files:
+                assert np.array_equal(a[key], b[key]), (name, key)

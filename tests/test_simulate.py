@@ -239,3 +239,28 @@ def test_chunk_boundaries_do_not_change_the_result(smooth_loop, monkeypatch):
     monkeypatch.setattr(simulate_module, "CHUNK_STEPS", 7)  # 2 intervals of 3 steps a chunk
     many_chunks = simulate(cl, x0, 0.03, 1e-3, noise_samples=noise, output_every=3, progress=False)
     _assert_identical(one_chunk, many_chunks)
+
+
+def test_rk4_tau_statistics_leave_the_run_unchanged_and_reduce_every_step(paper_loop):
+    # the driver with tau's statistics: the same records and state bit for bit as without;
+    # its per-period mean / min / max and total variation against tau at every step of an
+    # undecimated run (an independent reduction here)
+    cl, x0 = paper_loop
+    h, every = 1 / 64000, 16
+    plain = simulate(cl, x0, 0.02, h, backend="driver", output_every=every, progress=False)
+    stats = simulate(cl, x0, 0.02, h, backend="driver", output_every=every, progress=False,
+                     tau_stats=True)
+    steps = simulate(cl, x0, 0.02, h, backend="driver", output_every=1, progress=False)
+    for name in ("q", "qd", "tau", "ghat", "vartheta", "x_final"):
+        assert np.array_equal(getattr(plain, name), getattr(stats, name)), name
+    assert plain.box_violation_max == stats.box_violation_max and plain.tau_mean is None
+    every_tau = steps.tau[:-1]
+    per = every_tau.reshape(-1, every, cl.controller.n)
+    np.testing.assert_allclose(stats.tau_mean, per.mean(axis=1), rtol=1e-12, atol=1e-9)
+    np.testing.assert_array_equal(stats.tau_min, per.min(axis=1))
+    np.testing.assert_array_equal(stats.tau_max, per.max(axis=1))
+    tv = np.abs(np.diff(every_tau, axis=0)).sum(axis=0)
+    np.testing.assert_allclose(stats.tau_tv, tv, rtol=1e-12)
+    with pytest.raises(ValueError, match="driver"):
+        simulate(cl, x0, 0.02, h, backend="vm", output_every=every, progress=False,
+                 tau_stats=True)

@@ -36,11 +36,12 @@ def _write(tmp_path: Path, text: str, name: str = "arm.urdf") -> Path:
     return path
 
 
+@pytest.mark.parametrize("kind", ["frames", "dh"])
 @pytest.mark.parametrize("name", ["paper_2link", "planar_3link", "ur5_like"])
-def test_shipped_arm_round_trip(tmp_path: Path, name: str) -> None:
+def test_shipped_arm_round_trip(tmp_path: Path, name: str, kind: str) -> None:
     arm = derive.shipped_arm(name)
-    imported = load_urdf(_write(tmp_path, arm_to_urdf(arm)))
-    assert imported.kind == "dh" and imported.n == arm.n
+    imported = load_urdf(_write(tmp_path, arm_to_urdf(arm)), kind=kind)
+    assert imported.kind == kind and imported.n == arm.n
     assert _max_difference(arm, imported) < TOL
 
 
@@ -142,7 +143,7 @@ def test_combine_parallel_axis() -> None:
 def test_load_any_dispatches_on_suffix(tmp_path: Path) -> None:
     arm = derive.shipped_arm("planar_3link")
     urdf = load_any(_write(tmp_path, arm_to_urdf(arm), "x.URDF"))
-    assert urdf.kind == "dh" and urdf.n == 3
+    assert urdf.kind == "frames" and urdf.n == 3  # a URDF keeps its own frames
     toml = load_any(derive.arm.ARMS_DIR / "planar_3link.toml")
     assert toml == arm
 
@@ -161,9 +162,6 @@ BASE = [_link("base"), _link("a"), _link("b"), _link("c")]
       _joint("j3", "b", "c")], ['joint "j1"', "unsupported joint type 'floating'"]),
     ([_joint("j1", "base", "a", type="planar"), _joint("j2", "a", "b"),
       _joint("j3", "b", "c")], ['joint "j1"', "unsupported joint type 'planar'"]),
-    ([_joint("j1", "base", "a"), _joint("j2", "a", "b", extra='<limit lower="-1" upper="1" '
-                                        'effort="1" velocity="1"/><mimic joint="j1"/>'),
-      _joint("j3", "b", "c")], ['joint "j2"', "mimic"]),
     ([_joint("j1", "base", "a"), _joint("j2", "a", "b", axis="0 0 0"),
       _joint("j3", "b", "c")], ['joint "j2"', "axis", "non-zero"]),
     ([_joint("j1", "base", "a"), _joint("j2", "a", "ghost"), _joint("j3", "b", "c")],
@@ -181,16 +179,24 @@ def test_refusals_name_the_problem(tmp_path: Path, parts: list[str], words: list
     assert str(path) in str(info.value)
 
 
-def test_fixed_branch_is_allowed_but_massless_body_is_not(tmp_path: Path) -> None:
+def test_fixed_branch_is_allowed_and_massless_body_loads(tmp_path: Path) -> None:
     # A fixed side branch (a camera on link a) is merged, not refused as a branch.
     ok = _robot(*BASE, _link("camera", 0.1), _joint("j1", "base", "a"),
                 _joint("j2", "a", "b"), _joint("j3", "b", "c"),
                 _joint("cam", "a", "camera", type="fixed", xyz="0 0.1 0"))
     assert load_urdf(_write(tmp_path, ok)).n == 3
-    bad = _robot(_link("base"), "<link name=\"a\"/>", _link("b"), _joint("j1", "base", "a"),
-                 _joint("j2", "a", "b"))
-    with pytest.raises(derive.ArmError, match='joint "j1" moves links a with no mass'):
-        load_urdf(_write(tmp_path, bad, "bad.urdf"))
+    # A massless moving link whose joint gets inertia from the next link (Pinocchio loads it,
+    # H is positive definite): loaded, with H(q) = the closed form of the two-link chain.
+    massless = _robot(_link("base"), "<link name=\"a\"/>", _link("b", 2.0, "0.5 0 0"),
+                      _joint("j1", "base", "a"), _joint("j2", "a", "b", xyz="1 0 0"))
+    arm = load_urdf(_write(tmp_path, massless, "massless.urdf"))
+    assert arm.links[0].mass == 0.0
+    q2 = 0.7
+    h = derive.derive_dynamics(arm).mass_matrix([0.3, q2])
+    izz, m, r = 0.025, 2.0, np.array([1 + 0.5 * math.cos(q2), 0.5 * math.sin(q2)])
+    assert h[0, 0] == pytest.approx(izz + m * float(r @ r), rel=1e-12)
+    assert h[1, 1] == pytest.approx(izz + m * 0.25, rel=1e-12)
+    assert np.all(np.linalg.eigvalsh(h) > 0)
 
 
 def test_unreadable_files(tmp_path: Path) -> None:

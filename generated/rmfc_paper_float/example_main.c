@@ -19,18 +19,18 @@ int main(void)
         return 1;
     }
     for (k = 0; k < STEPS; ++k) {
-        const double t = k * RMFC_PAPER_SAMPLE_TIME;
+        const rmfc_paper_real t = (rmfc_paper_real)k * RMFC_PAPER_SAMPLE_TIME; /* float throughout */
         int status;
         for (i = 0; i < RMFC_PAPER_N; ++i) {
             /* a smooth made-up measurement around the reference's start */
-            const double q0 = (double)rmfc_paper_default_params.qM_init[i];
-            qbar[i] = (rmfc_paper_real)(q0 + 0.3 * sin(2.0 * t + i));
-            qdbar[i] = (rmfc_paper_real)(0.6 * cos(2.0 * t + i));
+            const rmfc_paper_real q0 = rmfc_paper_default_params.qM_init[i];
+            qbar[i] = q0 + 0.3f * sinf(2.0f * t + (rmfc_paper_real)i);
+            qdbar[i] = 0.6f * cosf(2.0f * t + (rmfc_paper_real)i);
         }
-        status = rmfc_paper_step(&controller, qbar, qdbar, (rmfc_paper_real)t, tau);
+        status = rmfc_paper_step(&controller, qbar, qdbar, tau); /* at t = k Ts */
         printf("%d %d", k, status);
         for (i = 0; i < RMFC_PAPER_N; ++i) {
-            printf(" %.17g", (double)tau[i]);
+            printf(" %.17g", (double)tau[i]); /* printf takes a double */
         }
         printf("\n");
     }

@@ -8,13 +8,28 @@ the one runner (`experiments.presets.arm_experiment`) and writes it with the one
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
-from rmfc_codegen.cli.common import prepare_output_dir
+from rmfc_codegen.cli import guards
+from rmfc_codegen.cli.common import (
+    OutputClaim,
+    add_force_argument,
+    add_selection_arguments,
+    announce_backend,
+    arm_limits,
+    claim_output_dir,
+    float_argument,
+    load_arm_argument,
+)
 from rmfc_codegen.design import DEFAULT_LABELS, PATH_HORIZON, VARTHETA_FACTOR, rules_per_joint
-from rmfc_codegen.errors import UserError
 from rmfc_codegen.experiments import metrics, presets, runner, setup, writer
-from rmfc_codegen.experiments.experiment import CONTINUOUS_BACKENDS, check_experiment
+from rmfc_codegen.experiments.experiment import (
+    CONTINUOUS_BACKENDS,
+    CONTINUOUS_METHODS,
+    check_experiment,
+    check_seed,
+)
 
 THETA0_CHOICES = ("nominal", "random")
 
@@ -22,6 +37,7 @@ THETA0_CHOICES = ("nominal", "random")
 def _common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("arm", metavar="ARM",
                    help="arm file (.toml or .urdf) or the name of a shipped arm")
+    add_selection_arguments(p)
     p.add_argument("--rule-base", choices=("grid", "per-joint"), default="per-joint",
                    help="grid: the paper's K^(2n) rules (n <= 3); per-joint: joint i's rules "
                         "read (q_i, qd_i), K^2 rules (default)")
@@ -34,10 +50,10 @@ def _common_arguments(p: argparse.ArgumentParser) -> None:
                    help="measurement noise on (uniform in [-0.056, 0.05], paper)")
     p.add_argument("--no-disturbance", action="store_true",
                    help="no disturbance (default: eq. 32's kind, scaled to the arm)")
-    p.add_argument("--step", type=float, default=None,
+    p.add_argument("--step", type=float_argument, default=None,
                    help="RK4 step in s (default: chosen from the robust term's size)")
     p.add_argument("--seed", type=int, default=0, help="theta0 and noise seed (default 0)")
-    p.add_argument("--vartheta-factor", type=float, default=VARTHETA_FACTOR, metavar="F",
+    p.add_argument("--vartheta-factor", type=float_argument, default=VARTHETA_FACTOR, metavar="F",
                    help=f"vartheta0 = F max |z_i| / phi (default {VARTHETA_FACTOR}, spec "
                         "Sec. 4; about 4 under measurement noise)")
 
@@ -51,6 +67,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     "closed loop, generate its C and compile it; print what was made.")
     _common_arguments(gen)
     gen.add_argument("--out", metavar="DIR", help="write the generated C and generate.json")
+    add_force_argument(gen)
     gen.set_defaults(func=generate_command)
 
     sim = sub.add_parser(
@@ -60,59 +77,100 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _common_arguments(sim)
     sim.add_argument("--out", metavar="DIR", default=None,
                      help="output directory (default rmfc-simulate-<arm>)")
-    sim.add_argument("--horizon", type=float, default=PATH_HORIZON, help="seconds (default 20)")
+    sim.add_argument("--horizon", type=float_argument, default=PATH_HORIZON,
+                     help="seconds (default 20)")
     sim.add_argument("--theta0", choices=THETA0_CHOICES, default="nominal",
                      help="nominal: least squares on the arm's own model (default); random: "
                           "beta ~ U(-10, 10), omega uniform over its box")
-    sim.add_argument("--offset", type=float, default=0.0,
+    sim.add_argument("--offset", type=float_argument, default=0.0,
                      help="start the plant at q_M(0) + OFFSET on every joint (default 0)")
     sim.add_argument("--backend", choices=CONTINUOUS_BACKENDS, default=None,
                      help="vm, integrator, driver or numpy (default: the fastest available)")
+    sim.add_argument("--method", choices=CONTINUOUS_METHODS, default="rk4",
+                     help="integrator: rk4 (default) or ros2 (linearly implicit in the tanh "
+                          "layer; backends driver and vm)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_force_argument(sim)
     sim.set_defaults(func=simulate_command)
 
 
 def _setup_from(args: argparse.Namespace) -> setup.ArmSetup:
-    if isinstance(args.seed, int) and args.seed < 0:
-        raise UserError(f"--seed must be a non-negative integer, got {args.seed!r}")
-    return setup.setup_arm(setup.resolve_arm(args.arm), rule_base=args.rule_base,
+    path, arm = load_arm_argument(args.arm, args=args)
+    return setup.setup_for(arm, arm_limits(arm), rule_base=args.rule_base,
                            labels=args.labels, reference_file=args.reference, noise=args.noise,
                            disturbance=not args.no_disturbance, seed=args.seed, step=args.step,
-                           vartheta_factor=args.vartheta_factor)
+                           name=arm.name or path.stem, vartheta_factor=args.vartheta_factor)
+
+
+def _check_cheap(args: argparse.Namespace) -> tuple[str, object]:
+    """What can be checked in milliseconds, before the derivation: the seed, the arm file,
+    the size of the rule base. Returns (arm name, Arm)."""
+    check_seed(args.seed)
+    path, arm = load_arm_argument(args.arm, args=args)
+    guards.check_size(arm, args.rule_base, args.labels)
+    return arm.name or path.stem, arm
 
 
 def generate_command(args: argparse.Namespace) -> int:
     """Set up, build, generate, compile; print the report."""
+    name, arm = _check_cheap(args)
+    claim: OutputClaim | None = None
     if args.out is not None:
-        prepare_output_dir(args.out)
-    made = setup.generate_arm(_setup_from(args), args.out)
+        stem = setup.c_name(name)
+        claim = claim_output_dir(args.out, "generate",
+                                 [f"{stem}.c", f"{stem}_cdef.h", "generate.json"],
+                                 force=args.force)
+    rules = rules_per_joint(args.rule_base, arm.n, args.labels)
+    slow = guards.derive_estimate(arm.n) > 2.0 or rules > 1000  # else done in ~2 s
+    if slow:
+        print(f"deriving and configuring {name} ...", file=sys.stderr, flush=True)
+    arm_setup = _setup_from(args)
+    if slow:
+        print(f"building, generating and compiling {arm.n} joints, {rules:,} rules per "
+              "joint ...", file=sys.stderr, flush=True)
+    made = setup.generate_arm(arm_setup, None if claim is None else claim.path)
+    if claim is not None:
+        claim.commit(made.report["files"])
     print(setup.format_generate_report(made.report))
     return 0
 
 
 def simulate_command(args: argparse.Namespace) -> int:
     """Set up, run as an experiment, write, print the per-joint table."""
+    name, arm = _check_cheap(args)
+    run_name = f"{args.theta0}-{'noise' if args.noise else 'clean'}"
+    claim = claim_output_dir(args.out or f"rmfc-simulate-{setup.c_name(name)}", "simulate",
+                             writer.planned_files([run_name], joints=True,
+                                                  extra=["config.txt"]), force=args.force)
     arm_setup = _setup_from(args)
+    guards.check_offset(args.offset, arm_setup.ranges)
     experiment = check_experiment(presets.arm_experiment(
         arm_setup, horizon=args.horizon, theta0=args.theta0, seed=args.seed,
-        offset=args.offset, backend=args.backend))
-    out = prepare_output_dir(args.out or f"rmfc-simulate-{setup.c_name(arm_setup.name)}")
+        offset=args.offset, backend=args.backend, method=args.method))
+    backend = announce_backend(args.backend)
     start = time.perf_counter()
     result = runner.run(experiment, progress=not args.quiet)
     meta = {"arm": arm_setup.name, "arm_file": str(setup.resolve_arm(args.arm)),
             **presets.describe(experiment), "theta0": args.theta0,
-            "backend": args.backend or "default", "rule_base": arm_setup.config.rule_base,
+            "backend": backend, "rule_base": arm_setup.config.rule_base,
             "rules_per_joint": rules_per_joint(arm_setup.config.rule_base, arm_setup.config.n,
                                                args.labels),
             "seconds": round(time.perf_counter() - start, 3), "ranges": arm_setup.ranges,
             "config": repr(arm_setup.config)}
+    out = claim.path
     written = writer.write_results(out, [result], meta, joints_title=arm_setup.name)
-    writer.write_text(out / "config.txt", repr(arm_setup.config) + "\n")
+    written.append(writer.write_text(out / "config.txt", repr(arm_setup.config) + "\n"))
+    claim.commit(written)
     first, last = metrics.convergence(result.trajectory)
     print(f"arm {arm_setup.name}: n = {arm_setup.config.n}, rule base "
           f"{arm_setup.config.rule_base}, step {arm_setup.step:g} s, {args.horizon:g} s in "
           f"{result.seconds:.1f} s")
-    print(writer.format_joint_table(result.summary, first, last))
+    print(writer.format_joint_table(result.summary, first, last, horizon=args.horizon,
+                                    joint_types=arm.joint_types))
     figures = [p.name for p in written if p.suffix == ".png"]
     print(f"written to {out.resolve()} ({', '.join(figures)})")
-    return 0 if result.summary["finite"] else 1
+    failed = guards.run_failures(result.summary)
+    if failed:
+        print(f"rmfc simulate: the run failed: {failed}", file=sys.stderr)
+        return 1
+    return 0

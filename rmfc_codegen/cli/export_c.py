@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from rmfc_codegen import export
-from rmfc_codegen.cli.common import prepare_output_dir
-from rmfc_codegen.config import RULE_BASES
+from rmfc_codegen.cli.common import (
+    add_controller_arguments,
+    add_force_argument,
+    claim_output_dir,
+    prepare_output_dir,
+)
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -20,26 +25,48 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("arm", help="arm file (.toml or .urdf) or the name of a shipped arm")
     p.add_argument("--out", required=True, help="output directory (created)")
-    p.add_argument("--precision", choices=export.PRECISIONS, default="double")
-    p.add_argument("--sample-time", type=float, default=export.DEFAULT_SAMPLE_TIME,
-                   help=f"sample period Ts in s (default {export.DEFAULT_SAMPLE_TIME:g})")
     p.add_argument("--prefix", default=export.DEFAULT_PREFIX,
                    help=f"C name prefix and file name (default {export.DEFAULT_PREFIX})")
-    p.add_argument("--rule-base", choices=RULE_BASES, default="grid")
-    p.add_argument("--seed", type=int, default=export.DEFAULT_SEED,
-                   help="seed of the random theta0")
-    p.add_argument("--theta0", choices=export.THETA0_SOURCES, default="random",
-                   help="random (paper Section V) or fitted to the arm file's model (Remark 4)")
+    p.add_argument("--max-state-bytes", type=int, default=export.DEFAULT_MAX_STATE_BYTES,
+                   help="warn if NAME_state is larger (default "
+                        f"{export.DEFAULT_MAX_STATE_BYTES}); also warns if the estimated "
+                        "step is longer than the sample period")
+    gate = p.add_argument_group("plausibility gate of the exported step (per joint)")
+    gate.add_argument("--q-min", type=float, nargs="+", metavar="Q",
+                      help="lowest accepted q (default: the joint's range widened by 10 %% of "
+                           "its width)")
+    gate.add_argument("--q-max", type=float, nargs="+", metavar="Q",
+                      help="highest accepted q (default: as --q-min)")
+    gate.add_argument("--qd-max", type=float, nargs="+", metavar="QD",
+                      help="largest accepted |qd| (default: 4 x the reference model's peak "
+                           "speed)")
+    gate.add_argument("--dq-max", type=float, nargs="+", metavar="DQ",
+                      help="largest accepted jump of q between samples (default: 20 x the "
+                           "default qd_max x Ts)")
+    add_controller_arguments(p)
+    add_force_argument(p)
     p.set_defaults(func=export_command)
+
+
+def _per_joint(values: list[float] | None) -> tuple[float, ...] | None:
+    return tuple(values) if values else None
 
 
 def export_command(args: argparse.Namespace) -> int:
     """Validate the options, export, write the files, print what was written."""
     options = export.validate_options(export.ExportOptions(
         prefix=args.prefix, precision=args.precision, sample_time=args.sample_time,
-        rule_base=args.rule_base, seed=args.seed, theta0=args.theta0))
-    files = export.export_arm(args.arm, options)
-    out = prepare_output_dir(args.out)
-    for written in export.write_package(files, out):
-        print(written)
+        rule_base=args.rule_base, seed=args.seed, theta0=args.theta0,
+        q_min=_per_joint(args.q_min), q_max=_per_joint(args.q_max),
+        qd_max=_per_joint(args.qd_max), dq_max=_per_joint(args.dq_max)))
+    prepare_output_dir(args.out)  # a bad --out fails before the export's work
+    report = export.export_report(args.arm, options, args.max_state_bytes)
+    files = report.files
+    for warning in report.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+    claim = claim_output_dir(args.out, "export-c", sorted(files), force=args.force)
+    written = export.write_package(files, claim.path)
+    claim.commit(written)
+    for path in written:
+        print(path)
     return 0

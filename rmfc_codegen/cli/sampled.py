@@ -6,11 +6,21 @@ from __future__ import annotations
 import argparse
 import time
 
-from rmfc_codegen import export
-from rmfc_codegen.cli.common import load_arm_argument, prepare_output_dir
-from rmfc_codegen.config import RULE_BASES
+from rmfc_codegen.cli.common import (
+    add_controller_arguments,
+    add_force_argument,
+    add_selection_arguments,
+    claim_output_dir,
+    float_argument,
+    load_arm_argument,
+)
 from rmfc_codegen.experiments import presets, runner, writer
-from rmfc_codegen.experiments.experiment import SAMPLED_CONTROLLERS, check_experiment
+from rmfc_codegen.experiments.experiment import (
+    DISCRETISATIONS,
+    PLANT_ENGINES,
+    SAMPLED_CONTROLLERS,
+    check_experiment,
+)
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -21,40 +31,96 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         description="Sampled-data simulation: the plant in continuous time, the controller "
                     "(the exported C step, or the same step in CasADi) once per period.",
     )
-    p.add_argument("arm", help="arm file (.toml or .urdf) or shipped arm name of the plant")
-    p.add_argument("--horizon", type=float, default=presets.DEFAULT_HORIZON,
+    p.add_argument("arm", help="arm file (.toml or .urdf) or shipped arm name: the design "
+                               "model the controller is built and theta0 fitted on")
+    add_selection_arguments(p)
+    p.add_argument("--horizon", type=float_argument, default=presets.DEFAULT_HORIZON,
                    help="simulated time in s (default 20)")
-    p.add_argument("--controller", choices=SAMPLED_CONTROLLERS, default="exported")
-    p.add_argument("--precision", choices=export.PRECISIONS, default="double")
-    p.add_argument("--sample-time", type=float, default=export.DEFAULT_SAMPLE_TIME,
-                   help=f"sample period in s (default {export.DEFAULT_SAMPLE_TIME:g})")
-    p.add_argument("--rule-base", choices=RULE_BASES, default="grid")
-    p.add_argument("--seed", type=int, default=export.DEFAULT_SEED)
-    p.add_argument("--theta0", choices=export.THETA0_SOURCES, default="random")
+    p.add_argument("--controller", choices=SAMPLED_CONTROLLERS, default=None,
+                   help="exported C step or the step in CasADi (default casadi; exported "
+                        "with --discretisation explicit: the exported C runs the explicit "
+                        "step until it adopts the implicit one)")
+    p.add_argument("--discretisation", choices=DISCRETISATIONS, default=None,
+                   help="the robust term per sample: implicit (backward Euler, default) or "
+                        "explicit (default with --controller exported: the C's own step); "
+                        "docs/discrete-rmfc.md")
+    p.add_argument("--plant", metavar="ARM",
+                   help="the arm being controlled (file or shipped name; default: the "
+                        "paper's real arm for paper_2link_nominal, else ARM itself)")
+    p.add_argument("--payload", type=float_argument, default=0.0, metavar="KG",
+                   help="point mass at the plant's last link, kg (default 0)")
+    p.add_argument("--mass-scale", type=float_argument, default=1.0,
+                   help="every plant link's mass and inertia times this (default 1)")
+    p.add_argument("--effort", type=float_argument, nargs="+", metavar="LIMIT",
+                   help="per-joint torque limits (N m or N) tau is clamped to (default: the "
+                        "plant arm's effort fields where every joint has one)")
+    p.add_argument("--no-effort-clamp", action="store_true",
+                   help="never clamp tau (default: clamp where limits are known)")
+    p.add_argument("--quantisation", type=int, metavar="COUNTS",
+                   help="encoder counts per revolution; qd from the quantised q by a "
+                        "filtered backward difference (default: exact q, qd)")
+    p.add_argument("--delay", type=int, default=0, metavar="SAMPLES",
+                   help="computation delay in samples before tau applies (default 0)")
+    for name, unit in (("viscous", "N m s/rad"), ("coulomb", "N m"), ("armature", "kg m^2")):
+        p.add_argument(f"--{name}", type=float_argument, nargs="+", metavar="VALUE",
+                       help=f"plant joint {name} {'friction ' if name != 'armature' else ''}"
+                            f"per joint, {unit} (default 0)")
+    add_controller_arguments(p)
+    p.add_argument("--plant-engine", choices=PLANT_ENGINES, default="derive",
+                   help="derive: the plant is derive's model by CVODES (default); pinocchio: "
+                        "Pinocchio's forward dynamics of the plant's URDF (pip install "
+                        "'rmfc-codegen[plant]'), dynamics the controller was not derived from")
     p.add_argument("--noise", action="store_true", help="measurement noise of config.noise")
     p.add_argument("--out", metavar="DIR",
                    help="write results.npz, summary.json, run.json, the figures and "
                         "results.csv (t, q, qd, qM, tau, status) into DIR")
+    add_force_argument(p)
     p.set_defaults(func=sampled_command)
+
+
+def resolve_discretisation(controller: str | None,
+                           discretisation: str | None) -> tuple[str, str]:
+    """(controller, discretisation) with the defaults filled in: implicit on the CasADi
+    controller, unless the exported controller or the explicit step is asked for (then
+    both: the exported C runs the explicit step only); both given stay as given
+    (`check_experiment` refuses exported + implicit)."""
+    if controller is None:
+        controller = "exported" if discretisation == "explicit" else "casadi"
+    if discretisation is None:
+        discretisation = "explicit" if controller == "exported" else "implicit"
+    return controller, discretisation
 
 
 def sampled_command(args: argparse.Namespace) -> int:
     """Run the sampled-data loop, print the tracking error, write the results if asked."""
-    _, arm = load_arm_argument(args.arm)
+    _, arm = load_arm_argument(args.arm, args=args)
+    plant = None if args.plant is None else load_arm_argument(args.plant, "--plant",
+                                                              args=args)[1]
+    args.controller, args.discretisation = resolve_discretisation(args.controller,
+                                                                  args.discretisation)
     experiment = check_experiment(presets.sampled_experiment(
         arm, horizon=args.horizon, sample_time=args.sample_time, controller=args.controller,
         precision=args.precision, rule_base=args.rule_base, theta0=args.theta0,
-        seed=args.seed, noise=args.noise))
-    out = prepare_output_dir(args.out) if args.out else None
+        seed=args.seed, noise=args.noise, plant_engine=args.plant_engine, plant=plant,
+        payload=args.payload, mass_scale=args.mass_scale,
+        discretisation=args.discretisation, effort=args.effort,
+        effort_clamp=not args.no_effort_clamp, quantisation=args.quantisation,
+        delay=args.delay, viscous=args.viscous, coulomb=args.coulomb,
+        armature=args.armature))
+    claim = None
+    if args.out:
+        claim = claim_output_dir(args.out, "sampled", writer.planned_files(
+            [experiment.name], continuous=args.controller == "casadi", csv=True),
+            force=args.force)
     start = time.perf_counter()
     result = runner.run(experiment)
     periods = len(result.trajectory.tau)
-    label = (f"{args.controller} controller ({args.precision}), Ts = "
+    label = (f"{args.controller} controller ({args.precision}, {args.discretisation}), Ts = "
              f"{experiment.loop.sample_time} s, {periods} periods")
     print(writer.format_sampled(result.summary, label))
-    if out is not None:
+    if claim is not None:
         meta = {**presets.describe(experiment), "seconds": round(time.perf_counter() - start, 3),
                 "config": repr(experiment.config)}
-        writer.write_results(out, [result], meta, csv=True)
-        print(f"written to {out.resolve()}")
+        claim.commit(writer.write_results(claim.path, [result], meta, csv=True))
+        print(f"written to {claim.path.resolve()}")
     return 0

@@ -25,6 +25,9 @@ from rmfc_codegen.errors import ArmSetupError
 DEFAULT_REVOLUTE_RANGE = (-math.pi, math.pi)  # rad, when the arm file gives no limits
 DEFAULT_PRISMATIC_RANGE = (-0.25, 0.25)  # m
 REFERENCE_FRACTION = 0.35  # steady-state excursion of q_M / half range of the joint
+# A swing about 0 stays within this fraction of the distance from 0 to either limit, so the
+# reference keeps a margin of 10 % of that distance inside the position limits.
+LIMIT_MARGIN = 0.9
 MAX_EXCURSION = 0.6  # rad: a revolute reference swings at most this far (paper: ~0.55)
 MAX_STROKE = 0.1  # m: a prismatic reference swings at most this far
 W0 = 2.0  # rad/s, natural frequency of the reference model (paper joint 2)
@@ -59,6 +62,12 @@ def joint_ranges(
     return tuple(out)
 
 
+def arm_ranges(arm: Any) -> tuple[tuple[float, float], ...]:
+    """`joint_ranges` of a derive Arm from its links' position limits (``range``, from the
+    URDF's <limit lower upper> or the TOML field), the defaults where a link gives none."""
+    return joint_ranges(arm.joint_types, tuple(link.range for link in arm.links))
+
+
 # --- reference model -----------------------------------------------------------------------
 
 
@@ -83,7 +92,7 @@ def default_reference(
         w = FREQUENCIES[i % len(FREQUENCIES)]
         excursion = REFERENCE_FRACTION * (hi - lo) / 2
         if lo < 0 < hi:  # keep the swing about 0 inside the range
-            excursion = min(excursion, 0.9 * -lo, 0.9 * hi)
+            excursion = min(excursion, LIMIT_MARGIN * -lo, LIMIT_MARGIN * hi)
         excursion = min(excursion, MAX_EXCURSION if kind == "revolute" else MAX_STROKE)
         amp.append(excursion / steady_gain(l1, l2, w))
         freq.append(w)

@@ -27,21 +27,47 @@ from rmfc_codegen.errors import ExperimentError
 # "nominal" is the least-squares fit to the design model (Remark 4, initialise.nominal_theta0).
 THETA0_SOURCES = ("random", "random-in-box", "nominal")
 CONTINUOUS_BACKENDS = ("vm", "integrator", "driver", "numpy")
+CONTINUOUS_METHODS = ("rk4", "ros2")  # simulate.METHODS
 SAMPLED_CONTROLLERS = ("exported", "casadi")
+# What integrates a sampled loop's plant: derive's own model by CVODES, or Pinocchio's ABA
+# (an engine that did not derive the controller's model; `derive.pinocchio_model`).
+PLANT_ENGINES = ("derive", "pinocchio")
 PRECISIONS = ("double", "float")
 OUTPUT_PERIOD = 1e-3  # s between stored samples of a continuous run (RMS, max, figures)
 MAX_STORED_SAMPLES = 50_000_000  # per array column: 50 000 s at OUTPUT_PERIOD (~400 MB)
 MAX_SAMPLED_HORIZON = 1e4  # s: `rmfc sampled`'s bound on the horizon
+# issue 11: a sample period a real arm uses (20 kHz .. 100 Hz), the robust term's
+# discretisations (`rmfc_codegen.discrete`), encoder resolution up to 2^30 counts per
+# revolution, and a computation delay of at most 100 samples.
+SAMPLE_TIME_RANGE = (50e-6, 10e-3)
+DISCRETISATIONS = ("implicit", "explicit")
+MAX_COUNTS = 2**30
+MAX_DELAY = 100
 
 
 @dataclass(frozen=True)
 class Continuous:
-    """The controller in continuous time with the plant: one RK4 step of `step` s over the
-    whole closed loop (plant, reference model, controller, adaptation), on `backend`
-    (None: the fastest this installation offers, `simulate.default_backend`)."""
+    """The controller in continuous time with the plant: fixed steps of `step` s of
+    `method` over the whole closed loop (plant, reference model, controller, adaptation), on
+    `backend` (None: the fastest this installation offers, `runner.default_backend`).
+    method: one of CONTINUOUS_METHODS, "rk4" (classical RK4, every backend) or "ros2" (the
+    linearly implicit ROS2 of rmfc_codegen.stiff; backends "driver" and "vm"). tau_stats:
+    also tau of eq. 15 at every step reduced per output period (mean, min, max) and its
+    total variation, so that no figure aliases the chatter (always with "ros2"; with "rk4"
+    on the driver at one more [tau; ghat] evaluation per step)."""
 
     step: float
     backend: str | None = None
+    method: str = "rk4"
+    tau_stats: bool = False
+
+    def __post_init__(self) -> None:
+        if self.method not in CONTINUOUS_METHODS:
+            raise ExperimentError(f"--method must be one of {', '.join(CONTINUOUS_METHODS)}; "
+                                  f"got {self.method!r}")
+        if self.method == "ros2" and self.backend not in (None, "driver", "vm"):
+            raise ExperimentError(f"--method ros2 runs on the backends driver and vm, not "
+                                  f"{self.backend!r}")
 
 
 @dataclass(frozen=True)
@@ -49,11 +75,28 @@ class Sampled:
     """The controller once per sample period `sample_time` with the measurement and the
     torque held (zero-order hold), the plant by CVODES in between. `controller`: "exported"
     (the exported C package, compiled for this machine) or "casadi" (the same step by
-    CasADi's virtual machine, double only)."""
+    CasADi's virtual machine, double only). `plant_engine`: one of PLANT_ENGINES."""
 
     sample_time: float
     controller: str = "exported"
     precision: str = "double"
+    plant_engine: str = "derive"
+    # issue 11: the robust term's discretisation (`rmfc_codegen.discrete`; None: "implicit"
+    # for the CasADi controller, "explicit" for the exported C, which runs the explicit step
+    # only until it adopts the implicit one; `discretisation_of`), the effort limits tau is
+    # clamped to (None: the plant arm's `effort` fields where every joint has one, else no
+    # clamp; `effort_clamp` False: never), encoder counts per revolution (None: exact q and
+    # qd), and the computation delay in samples (`experiments.sensors`).
+    discretisation: str | None = None
+    effort: tuple[float, ...] | None = None
+    effort_clamp: bool = True
+    quantisation: int | None = None
+    delay: int = 0
+    # the plant's joint friction (viscous N m s/rad, Coulomb N m) and armature (kg m^2), per
+    # joint, None: 0 (`perturb.JointTerms`; derive plant engine only)
+    viscous: tuple[float, ...] | None = None
+    coulomb: tuple[float, ...] | None = None
+    armature: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -78,6 +121,8 @@ class Experiment:
     seed: int = 0
     offset: float = 0.0
     metrics: str = "full"
+    # what was done to the plant (name, value), e.g. (("payload_kg", 2.0),): for run.json
+    perturbations: tuple[tuple[str, float], ...] = ()
 
 
 def _is_number(x: object) -> bool:
@@ -118,6 +163,44 @@ def stored_samples(experiment: Experiment) -> int:
     return int(experiment.horizon / period) + 1
 
 
+def discretisation_of(loop: Sampled) -> str:
+    """The loop's discretisation, its default resolved (`Sampled.discretisation`)."""
+    if loop.discretisation is not None:
+        return loop.discretisation
+    return "explicit" if loop.controller == "exported" else "implicit"
+
+
+def check_sampled_devices(e: Experiment, loop: Sampled) -> None:
+    """The issue-11 fields of a sampled loop: discretisation, effort, quantisation, delay."""
+    if discretisation_of(loop) not in DISCRETISATIONS:
+        raise ExperimentError(f"--discretisation must be one of {', '.join(DISCRETISATIONS)}")
+    if discretisation_of(loop) == "implicit" and loop.controller == "exported":
+        raise ExperimentError("--discretisation implicit runs with --controller casadi: the "
+                              "exported C step is explicit until it adopts the implicit step")
+    if loop.effort is not None:
+        if len(loop.effort) != e.config.n or not all(
+                _is_number(v) and math.isfinite(v) and v > 0 for v in loop.effort):
+            raise ExperimentError(f"--effort: {loop.effort!r} must be {e.config.n} numbers "
+                                  "> 0 (N m or N)")
+    for name in ("viscous", "coulomb", "armature"):
+        values = getattr(loop, name)
+        if values is not None and (len(values) != e.config.n or not all(
+                _is_number(v) and math.isfinite(v) and v >= 0 for v in values)):
+            raise ExperimentError(f"--{name}: {values!r} must be {e.config.n} numbers >= 0")
+        if values is not None and any(values) and loop.plant_engine != "derive":
+            raise ExperimentError(f"--{name} runs with --plant-engine derive")
+    q = loop.quantisation
+    if q is not None and not (isinstance(q, int) and not isinstance(q, bool)
+                              and 2 <= q <= MAX_COUNTS):
+        raise ExperimentError(f"--quantisation: {q!r} counts per revolution must be an "
+                              f"integer in [2, {MAX_COUNTS}]")
+    d = loop.delay
+    if not (isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_DELAY):
+        raise ExperimentError(f"--delay: {d!r} samples must be an integer in [0, {MAX_DELAY}]")
+    if (q is not None or d) and loop.controller != "casadi":
+        raise ExperimentError("--quantisation and --delay run with --controller casadi")
+
+
 def check_experiment(experiment: Experiment) -> Experiment:
     """Validate every field against its bound before any work; return the experiment."""
     e = experiment
@@ -140,14 +223,22 @@ def check_experiment(experiment: Experiment) -> Experiment:
     elif isinstance(loop, Sampled):
         check_horizon(e.horizon, MAX_SAMPLED_HORIZON)
         ts = loop.sample_time
-        if not (_is_number(ts) and math.isfinite(ts) and 0 < ts <= 1.0):
-            raise ExperimentError(f"--sample-time: {ts!r} s must be a number in (0, 1] s")
+        lo, hi = SAMPLE_TIME_RANGE
+        if not (_is_number(ts) and math.isfinite(ts) and lo <= ts <= hi):
+            raise ExperimentError(f"--sample-time: {ts!r} s must be a number in "
+                                  f"[{lo:g}, {hi:g}] s")
         if loop.controller not in SAMPLED_CONTROLLERS:
             raise ExperimentError(f"--controller must be one of {', '.join(SAMPLED_CONTROLLERS)}")
         if loop.precision not in PRECISIONS:
             raise ExperimentError(f"--precision must be one of {', '.join(PRECISIONS)}")
         if loop.controller == "casadi" and loop.precision != "double":
             raise ExperimentError("--precision: the CasADi controller runs in double only")
+        if loop.plant_engine not in PLANT_ENGINES:
+            raise ExperimentError(f"--plant-engine must be one of {', '.join(PLANT_ENGINES)}")
+        if loop.plant_engine != "derive" and loop.controller == "casadi":
+            raise ExperimentError("--plant-engine pinocchio runs with --controller exported "
+                                  "(the CasADi controller folds the plant into CasADi)")
+        check_sampled_devices(e, loop)
         if e.config.noise.enabled and abs(e.config.noise.period - ts) > 1e-12:
             raise ExperimentError(f"--noise: the noise period {e.config.noise.period} s must "
                                   "equal --sample-time")

@@ -4,7 +4,7 @@ Steps, the same for every experiment (module docstring of `experiments.experimen
 1. derive the design model and the plant (disk-cached by `derive`);
 2. theta0 from its source, on the design model only (nothing of the plant reaches the
    controller);
-3. close the loop: continuous RK4 on a backend (`simulate.simulate`), or sampled, the
+3. close the loop: continuous RK4 or ROS2 on a backend (`simulate.simulate`), or sampled, the
    exported step once per period against the CVODES plant (`experiments.sampled_loop`);
 4. the metrics of summary.json (`experiments.metrics`).
 Nothing is written here: `experiments.writer` writes a list of Results.
@@ -12,8 +12,11 @@ Nothing is written here: `experiments.writer` writes a list of Results.
 
 from __future__ import annotations
 
+import concurrent.futures
+import multiprocessing
 import os
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 
@@ -22,6 +25,7 @@ import numpy as np
 import derive
 from rmfc_codegen import build, initialise, reference_numpy, simulate
 from rmfc_codegen.design import random_theta0_in_box
+from rmfc_codegen.errors import ExperimentError
 from rmfc_codegen.experiments import metrics, sampled_loop
 from rmfc_codegen.experiments.experiment import (
     OUTPUT_PERIOD,
@@ -80,7 +84,9 @@ def output_every(step: float, horizon: float) -> int:
 
 def run_continuous(experiment: Experiment, theta0: np.ndarray, plant: object,
                    progress: bool = False) -> object:
-    """The closed loop in continuous time (eqs. 1-28 with the plant) by fixed-step RK4."""
+    """The closed loop in continuous time (eqs. 1-28 with the plant) by fixed steps of the
+    loop's method (RK4 or ROS2; `plant` also enters ROS2's stiff Jacobian), with tau's
+    statistics where the loop asks for them and the backend gives them."""
     e, loop = experiment, experiment.loop
     backend = loop.backend or default_backend()
     samples = simulate.make_noise_samples(e.config, e.horizon) if e.config.noise.enabled else None
@@ -94,8 +100,12 @@ def run_continuous(experiment: Experiment, theta0: np.ndarray, plant: object,
     cl = build.build_closed_loop(e.config, plant)
     q0 = np.asarray(e.config.reference.q0, dtype=float) + e.offset
     x0 = build.initial_state(cl, theta0, q0=q0)
+    # tau's statistics come with ROS2, and with RK4 where the driver can record every step
+    stats = loop.tau_stats and (loop.method == "ros2" or backend == "driver")
     return simulate.simulate(cl, x0, e.horizon, loop.step, noise_samples=samples, theta0=theta0,
-                             backend=backend, output_every=every, progress=progress)
+                             backend=backend, output_every=every, progress=progress,
+                             method=loop.method, plant=plant, tau_stats=stats,
+                             label=e.name)
 
 
 def run(experiment: Experiment, progress: bool = False) -> Result:
@@ -105,6 +115,9 @@ def run(experiment: Experiment, progress: bool = False) -> Result:
     start = time.perf_counter()
     model = derive.derive_dynamics(e.model)
     plant = model if e.plant == e.model else derive.derive_dynamics(e.plant)
+    if progress and e.theta0 == "nominal":
+        print(f"{e.name}: fitting theta0 to the nominal model (IPOPT) ...", file=sys.stderr,
+              flush=True)
     theta0, fit = initial_theta(e, model)
     if isinstance(e.loop, Continuous):
         traj = run_continuous(e, theta0, plant, progress)
@@ -114,8 +127,50 @@ def run(experiment: Experiment, progress: bool = False) -> Result:
     return Result(e, traj, theta0, metrics.summarise(e, traj), fit, seconds)
 
 
-def run_all(experiments: list[Experiment], progress: bool = False) -> list[Result]:
-    """Every experiment in order (each validated before the first runs)."""
+def _run_quietly(experiment: Experiment) -> Result:
+    """`run` without a progress bar: the body of one worker process of `run_all`."""
+    return run(experiment, progress=False)
+
+
+def default_jobs() -> int:
+    """Worker processes of `run_all` by default: one per core this process may use."""
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+def run_all(experiments: list[Experiment], progress: bool = False,
+            jobs: int = 1) -> list[Result]:
+    """Every experiment, results in the given order (each validated before the first runs).
+
+    jobs > 1 runs them in that many worker processes (spawned, so each starts from a clean
+    interpreter; the compiled models come from the shared disk cache). Every run is
+    deterministic and independent of the others, so the results are the same bytes as a
+    serial run (tests/test_paper.py). With `progress`, a line on stderr names each run as it
+    starts (serial, with its progress bar) or as it ends (parallel)."""
     for e in experiments:
         check_experiment(e)
-    return [run(e, progress) for e in experiments]
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ExperimentError(f"--jobs must be a positive integer, got {jobs!r}")
+    total = len(experiments)
+    jobs = min(jobs, total)
+    if jobs == 1:
+        results = []
+        for i, e in enumerate(experiments):
+            if progress:
+                print(f"[{i + 1}/{total}] {e.name} ({e.horizon:g} s)", file=sys.stderr,
+                      flush=True)
+            results.append(run(e, progress))
+        return results
+    if progress:
+        print(f"running {total} experiments in {jobs} processes", file=sys.stderr, flush=True)
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context) as pool:
+        futures = {pool.submit(_run_quietly, e): i for i, e in enumerate(experiments)}
+        results: list[Result | None] = [None] * total
+        for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
+            i = futures[future]
+            results[i] = future.result()
+            if progress:
+                r = results[i]
+                print(f"[{done}/{total}] {r.scenario} done in {r.seconds:.1f} s",
+                      file=sys.stderr, flush=True)
+    return [r for r in results if r is not None]

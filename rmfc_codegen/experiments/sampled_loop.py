@@ -9,6 +9,10 @@ The controller is one of
 - the same sampled step `export.sampled_step` by CasADi's virtual machine, chunks of periods
   folded with `mapaccum` (`casadi_run`, the reference of the export tests).
 Both see the same plant Function, so their trajectories differ only by the controller.
+With ``plant_engine = "pinocchio"`` the plant is Pinocchio's forward dynamics (ABA) of the
+plant arm's URDF instead (`pinocchio_plant`: classical RK4, PINOCCHIO_SUBSTEPS steps a
+period, the disturbance added to tau as above), so the controller is checked against
+dynamics that derive did not produce.
 `run_sampled` runs an `Experiment` whose loop is `Sampled`.
 """
 
@@ -20,22 +24,32 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from rmfc_codegen import build, export, simulate
+import derive
+from derive.pinocchio_model import PinocchioArm
+from rmfc_codegen import build, discrete, export, simulate
 from rmfc_codegen.config import RMFCConfig
+from rmfc_codegen.controller import box_violation
 from rmfc_codegen.errors import ExperimentError
-from rmfc_codegen.experiments.experiment import Experiment, Sampled
+from rmfc_codegen.experiments import sensors
+from rmfc_codegen.experiments.experiment import Experiment, Sampled, discretisation_of
+from rmfc_codegen.experiments.perturb import JointTerms, plant_acceleration
 
 # CVODES tolerances of the plant: tight enough that the plant's own error (about 1e-8 rad
 # over 20 s) is far below the torque chatter; both controllers share the plant Function, so
 # the comparisons of the tests do not depend on them.
 PLANT_RELTOL = 1e-8
 PLANT_ABSTOL = 1e-10
+# RK4 steps per sample period of the Pinocchio plant: at Ts = 1 ms a step of 0.1 ms, whose
+# local error (h^5 times the fifth derivative) is far below CVODES's tolerances above.
+PINOCCHIO_SUBSTEPS = 10
 CHUNK = 100  # periods folded per CasADi call: (state size x CHUNK) doubles of output
 
 
-def plant_integrator(plant: object, config: RMFCConfig, sample_time: float) -> ca.Function:
+def plant_integrator(plant: object, config: RMFCConfig, sample_time: float,
+                     terms: JointTerms | None = None) -> ca.Function:
     """CVODES over one period: plant(x0 = [q; qd], p = [tau; t0]) -> xf, tau held and the
-    time t0 + t fed to the disturbance. `plant` is a derive.Dynamics (its `forward`).
+    time t0 + t fed to the disturbance. `plant` is a derive.Dynamics (its `forward`), with
+    friction and armature `terms` where given (`perturb.plant_acceleration`).
 
     Returned as a two-input MX Function around the integrator: called from Python it costs
     about 240 us a period against 350 us for the integrator's own seven-input call."""
@@ -44,7 +58,8 @@ def plant_integrator(plant: object, config: RMFCConfig, sample_time: float) -> c
     p = ca.SX.sym("p", n + 1)
     t = ca.SX.sym("t")
     q, qd, tau, t0 = x[:n], x[n:], p[:n], p[n]
-    qdd = plant.forward(q, qd, tau + build.disturbance(qd, t0 + t, config.disturbance, n))
+    qdd = plant_acceleration(plant, q, qd, tau + build.disturbance(qd, t0 + t,
+                                                                  config.disturbance, n), terms)
     dae = {"x": x, "p": p, "t": t, "ode": ca.vertcat(qd, qdd)}
     opts = {"abstol": PLANT_ABSTOL, "reltol": PLANT_RELTOL}
     cvodes = ca.integrator("cvodes_plant", "cvodes", dae, 0.0, float(sample_time), opts)
@@ -63,6 +78,9 @@ class SampledRun:
     qd: np.ndarray
     tau: np.ndarray
     status: np.ndarray
+    vartheta: np.ndarray | None = None  # (K+1 x n) the controller's, where the run has it
+    ghat: np.ndarray | None = None  # (K x n) eq. 15's divisor of each step
+    box_violation: np.ndarray | None = None  # (K) after each step, `box_violation`
 
 
 # A controller: (k, t_k, qbar, qdbar) -> (status, tau) for each period in order.
@@ -92,6 +110,20 @@ def run(
     return SampledRun(np.arange(periods + 1) * sample_time, xs[:, :n], xs[:, n:], taus, status)
 
 
+@dataclass(frozen=True)
+class Devices:
+    """What stands between the plant and the controller (issue 11, item 2): the
+    discretisation of the step (`rmfc_codegen.discrete`), the effort limits (None: none),
+    encoder counts per revolution (None: exact) and the delay in samples
+    (`experiments.sensors`)."""
+
+    discretisation: str = "explicit"
+    effort: np.ndarray | None = None
+    quantisation: int | None = None
+    delay: int = 0
+    coupling: float = 1.0  # the design model's `discrete.coupling_factor` (implicit)
+
+
 def casadi_run(
     controller: object,
     plant_fn: ca.Function,
@@ -100,44 +132,60 @@ def casadi_run(
     periods: int,
     sample_time: float,
     noise: np.ndarray | None = None,
+    devices: Devices = Devices(),
 ) -> SampledRun:
-    """The reference run: the sampled step and the plant both inside CasADi's virtual
+    """The reference run: the step of `discrete.discrete_step` (explicit: the exported
+    step's mathematics bit for bit), the sensors and the plant all inside CasADi's virtual
     machine, CHUNK periods per call (mapaccum), so that the 2.5k-entry controller state
-    never crosses into Python per period."""
-    n = controller.n
-    step = export.sampled_step(controller, sample_time)
+    never crosses into Python per period. Also returns vartheta at every instant, ghat and
+    the box violation of each step (the controller's own state)."""
+    n, dev = controller.n, devices
+    step = discrete.discrete_step(controller, sample_time, dev.discretisation, dev.effort,
+                                  dev.coupling)
+    n_s = sensors.sensor_size(n, dev.quantisation, dev.delay)
     xp, z = ca.MX.sym("xp", 2 * n), ca.MX.sym("z", step.size1_in(0))
-    t, nz = ca.MX.sym("t"), ca.MX.sym("noise", 2 * n)
-    z_next, tau = step(z, xp + nz, t, ca.DM(np.asarray(theta0, dtype=float)))
-    xp_next = plant_fn(xp, ca.vertcat(tau, t))
-    period = ca.Function("period", [xp, z, t, nz], [xp_next, z_next, tau])
+    sens, t, nz = ca.MX.sym("sensor", n_s), ca.MX.sym("t"), ca.MX.sym("noise", 2 * n)
+    xbar, sens_meas = sensors.measure(xp[:n], xp[n:], nz, sens, dev.quantisation, sample_time)
+    z_next, tau = step(z, xbar, t, ca.DM(np.asarray(theta0, dtype=float)))
+    applied, fifo = sensors.delayed(tau, sens, dev.quantisation, dev.delay)
+    xp_next = plant_fn(xp, ca.vertcat(applied, t))
+    n_th = n * controller.n_theta
+    vt = slice(2 * n + n_th, 3 * n + n_th)  # vartheta in z
+    extra = ca.vertcat(controller.ghat(xbar, z[2 * n: 2 * n + n_th]),
+                       box_violation(z_next[2 * n: 2 * n + n_th], z_next[vt],
+                                     controller.config.adaptation, n, controller.rules))
+    period = ca.Function("period", [xp, z, sens, t, nz],
+                         [xp_next, z_next, ca.vertcat(sens_meas, fifo), applied, extra])
     noise = np.zeros((periods, 2 * n)) if noise is None else np.asarray(noise, dtype=float)
-    x, zk = np.asarray(x0, dtype=float), export.initial_z(controller, theta0)
-    xs, taus = [x], []
+    x = np.asarray(x0, dtype=float)
+    zk = discrete.initial_z(controller, theta0, dev.discretisation)
+    sk = sensors.initial_sensor_state(x[:n], dev.quantisation, dev.delay)
+    xs, varthetas, taus, extras = [x], [zk[vt]], [], []
     folded: dict[int, ca.Function] = {}
     for start in range(0, periods, CHUNK):
         m = min(CHUNK, periods - start)
         if m not in folded:
-            folded[m] = period.mapaccum("chunk", m, 2)
+            folded[m] = period.mapaccum("chunk", m, 3)
         ts = (start + np.arange(m)) * sample_time
-        xo, zo, to = folded[m](x, zk, ts.reshape(1, -1), noise[start : start + m].T)
-        xo = np.asarray(xo)
+        xo, zo, so, to, eo = folded[m](x, zk, sk, ts.reshape(1, -1), noise[start: start + m].T)
+        xo, zo = np.asarray(xo), np.asarray(zo)
         xs.extend(xo.T)
+        varthetas.extend(zo[vt].T)
         taus.extend(np.asarray(to).T)
-        x, zk = xo[:, -1], np.asarray(zo)[:, -1]
-    xs = np.array(xs)
+        extras.extend(np.asarray(eo).T)
+        x, zk, sk = xo[:, -1], zo[:, -1], np.asarray(so)[:, -1]
+    xs, extras = np.array(xs), np.array(extras)
     return SampledRun(
-        np.arange(periods + 1) * sample_time,
-        xs[:, :n],
-        xs[:, n:],
-        np.array(taus),
-        np.zeros(periods, dtype=int),
-    )
+        np.arange(periods + 1) * sample_time, xs[:, :n], xs[:, n:], np.array(taus),
+        np.zeros(periods, dtype=int), vartheta=np.array(varthetas), ghat=extras[:, :n],
+        box_violation=extras[:, n])
 
 
-def reference_trajectory(controller: object, periods: int, sample_time: float) -> np.ndarray:
-    """qM at the sample instants ((periods + 1) x n): the controller's own reference model,
-    advanced by the same RK4 step as the exported controller."""
+def reference_trajectory(controller: object, periods: int, sample_time: float,
+                         velocities: bool = False) -> np.ndarray:
+    """qM at the sample instants ((periods + 1) x n; with `velocities` [qM, qdM], (periods +
+    1) x 2n): the controller's own reference model, advanced by the same RK4 step as the
+    exported controller."""
     n = controller.n
     qm, qdm, t = ca.MX.sym("qM", n), ca.MX.sym("qdM", n), ca.MX.sym("t")
     qm1, qdm1 = export.rk4_reference(controller.reference, qm, qdm, t, sample_time)
@@ -146,9 +194,41 @@ def reference_trajectory(controller: object, periods: int, sample_time: float) -
     s0 = np.r_[cfg.q0, cfg.qd0]
     ts = (np.arange(periods) * sample_time).reshape(1, -1)
     out = np.asarray(one.mapaccum("refs", periods, 1)(s0, ts))
-    return np.vstack([s0[:n], out[:n].T])
+    return np.vstack([s0, out.T]) if velocities else np.vstack([s0[:n], out[:n].T])
 
 
+
+
+def pinocchio_plant(plant: object, config: RMFCConfig, sample_time: float,
+                    substeps: int = PINOCCHIO_SUBSTEPS) -> Callable:
+    """One period of the plant by Pinocchio: f(x0 = [q; qd], p = [tau; t0]) -> xf, with
+    qdd = ABA(q, qd, tau + disturbance(qd, t)) of `plant.arm` (a derive.Dynamics' arm, through
+    its URDF) and classical RK4 of `substeps` steps; the same call as `plant_integrator`."""
+    reference = PinocchioArm.from_arm(plant.arm)
+    n = plant.n
+    qd_s, t_s = ca.SX.sym("qd", n), ca.SX.sym("t")
+    disturbance = ca.Function("disturbance", [qd_s, t_s],
+                              [build.disturbance(qd_s, t_s, config.disturbance, n)])
+    h = float(sample_time) / substeps
+
+    def rate(x: np.ndarray, tau: np.ndarray, t: float) -> np.ndarray:
+        q, qd = x[:n], x[n:]
+        extra = np.asarray(disturbance(qd, t)).ravel()
+        return np.r_[qd, reference.forward_dynamics(q, qd, tau + extra)]
+
+    def step(x0: object, p: object) -> np.ndarray:
+        x, p = np.asarray(x0, float).ravel(), np.asarray(p, float).ravel()
+        tau, t0 = p[:n], float(p[n])
+        for k in range(substeps):
+            t = t0 + k * h
+            k1 = rate(x, tau, t)
+            k2 = rate(x + 0.5 * h * k1, tau, t + 0.5 * h)
+            k3 = rate(x + 0.5 * h * k2, tau, t + 0.5 * h)
+            k4 = rate(x + h * k3, tau, t + h)
+            x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+    return step
 
 
 @dataclass(frozen=True)
@@ -163,6 +243,60 @@ class SampledTrajectory:
     qM: np.ndarray  # noqa: N815 - paper name
     tau: np.ndarray
     status: np.ndarray
+    qdM: np.ndarray | None = None  # noqa: N815 - paper name; K + 1 x n
+    # the CasADi controller's own state (None for the exported C): vartheta at the K + 1
+    # instants, ghat and the largest box violation over the K steps
+    vartheta: np.ndarray | None = None
+    ghat: np.ndarray | None = None
+    box_violation_max: float | None = None
+    effort: np.ndarray | None = None  # the limits tau was clamped to (None: no clamp)
+
+
+def joint_terms(loop: Sampled, n: int) -> JointTerms | None:
+    """The loop's friction and armature as `perturb.JointTerms` (None when all are 0)."""
+    values = [tuple(float(v) for v in (getattr(loop, k) or (0.0,) * n))
+              for k in ("viscous", "coulomb", "armature")]
+    return None if not any(any(v) for v in values) else JointTerms(*values)
+
+
+def lag_factor(delay: int, filter_samples: float) -> float:
+    """How much more the implicit step assumes its robust term moves s_i when the loop lags:
+    1 + 2 delay + filter_samples. The deadbeat fraction a of x_{k+1} = x_k - a x_{k-d} is
+    stable only for a < 2 sin(pi / (2 (2d + 1))) (1 at d = 1), so a delay of d samples takes
+    a = 1 / (1 + 2d); the velocity filter's time constant (in samples) lags qd likewise.
+    Measured at 1 kHz (nominal-clean): delay 1 with 3: 10-20 s RMS 0.0002 / 0.0005 rad
+    (0.15 / 0.20 with 1); 65 536 counts and T_f = 2 ms with 3: 0.0023 / 0.0031 (0.048 /
+    0.135 with 1)."""
+    return 1.0 + 2.0 * delay + filter_samples
+
+
+def design_coupling(controller: object, model_arm: object) -> float:
+    """`discrete.design_coupling` of the design model (never the plant)."""
+    return discrete.design_coupling(controller, derive.derive_dynamics(model_arm).H)
+
+
+def effort_limits(loop: Sampled, plant_arm: object) -> np.ndarray | None:
+    """The limits tau is clamped to: `loop.effort`, else the plant arm's `effort` fields
+    when every joint has one; None when `effort_clamp` is off or no limit is known."""
+    if not loop.effort_clamp:
+        return None
+    if loop.effort is not None:
+        return np.asarray(loop.effort, dtype=float)
+    limits = [getattr(link, "effort", None) for link in plant_arm.links]
+    return None if any(v is None for v in limits) else np.asarray(limits, dtype=float)
+
+
+def clamped_step_fn(step: StepFn, effort: np.ndarray | None) -> StepFn:
+    """`step` with its torque clamped to [-effort, effort] (the exported C clamps nothing
+    yet, so its adaptation is not held while a joint saturates)."""
+    if effort is None:
+        return step
+
+    def clamped(k: int, t: float, qbar: np.ndarray, qdbar: np.ndarray) -> tuple[int, np.ndarray]:
+        status, tau = step(k, t, qbar, qdbar)
+        return status, np.clip(tau, -effort, effort)
+
+    return clamped
 
 
 EXPORTED_PREFIX = "rmfc_sampled"  # C prefix of the package compiled for the host
@@ -183,10 +317,20 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
     if config.noise.enabled:
         noise = simulate.make_noise_samples(config, periods * ts)[:periods]
     controller = build.build_controller(config)
-    plant_fn = plant_integrator(plant, config, ts)
+    if loop.plant_engine == "pinocchio":
+        plant_fn = pinocchio_plant(plant, config, ts)
+    else:
+        plant_fn = plant_integrator(plant, config, ts, joint_terms(loop, config.n))
     x0 = np.r_[np.asarray(config.reference.q0) + e.offset, config.reference.qd0]
+    effort = effort_limits(loop, e.plant)
     if loop.controller == "casadi":
-        result = casadi_run(controller, plant_fn, theta0, x0, periods, ts, noise)
+        scheme = discretisation_of(loop)
+        coupling = 1.0
+        if scheme == "implicit":
+            coupling = design_coupling(controller, e.model) * lag_factor(
+                loop.delay, sensors.VELOCITY_FILTER_TIME / ts if loop.quantisation else 0.0)
+        devices = Devices(scheme, effort, loop.quantisation, loop.delay, coupling)
+        result = casadi_run(controller, plant_fn, theta0, x0, periods, ts, noise, devices)
     else:
         options = export.validate_options(export.ExportOptions(
             prefix=EXPORTED_PREFIX, precision=loop.precision, sample_time=ts,
@@ -194,6 +338,11 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
         files = export.export_package(e.model, f"{e.model.name}.toml", options)
         host = export.HostController(files, options.prefix)
         host.init()
-        result = run(plant_fn, host.as_step_fn(), x0, periods, ts, noise)
-    qm = reference_trajectory(controller, periods, ts)
-    return SampledTrajectory(result.t, result.q, result.qd, qm, result.tau, result.status)
+        result = run(plant_fn, clamped_step_fn(host.as_step_fn(), effort), x0, periods, ts,
+                     noise)
+    ref = reference_trajectory(controller, periods, ts, velocities=True)
+    n = controller.n
+    bv = None if result.box_violation is None else float(np.max(result.box_violation))
+    return SampledTrajectory(result.t, result.q, result.qd, ref[:, :n], result.tau,
+                             result.status, qdM=ref[:, n:], vartheta=result.vartheta,
+                             ghat=result.ghat, box_violation_max=bv, effort=effort)

@@ -17,6 +17,7 @@ from typing import Any
 
 import derive
 import derive.urdf
+from derive.singular import mass_matrix_problems
 from rmfc_codegen import backends, build, generate
 from rmfc_codegen import compile as cmp
 from rmfc_codegen.config import Noise, RMFCConfig
@@ -32,6 +33,8 @@ from rmfc_codegen.design import (
     joint_ranges,
     read_reference_file,
 )
+from rmfc_codegen.errors import ArmSetupError
+from rmfc_codegen.experiments import writer
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,9 @@ def setup_for(arm: Any, limits: Sequence[tuple[float, float] | None] | None = No
     dyn = derive.derive_dynamics(arm) if dynamics is None else dynamics
     derive_seconds = time.perf_counter() - start
     ranges = joint_ranges(arm.joint_types, limits)
+    singular = mass_matrix_problems(arm, dyn, ranges)
+    if singular:  # the design below inverts H along the path, the plant at every step
+        raise ArmSetupError("; ".join(singular))
     reference = None
     source = "reference"
     if reference_file is not None:
@@ -151,13 +157,12 @@ def generate_arm(setup: ArmSetup, out: str | Path | None = None,
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         stem = c_name(setup.name)
-        (out / f"{stem}.c").write_text(model.source)
-        (out / f"{stem}_cdef.h").write_text(model.cdef)
+        writer.write_text(out / f"{stem}.c", model.source)
+        writer.write_text(out / f"{stem}_cdef.h", model.cdef)
         report["files"] = [str(out / f"{stem}.c"), str(out / f"{stem}_cdef.h"),
                            str(out / "generate.json")]
-        (out / "generate.json").write_text(json.dumps({"report": report,
-                                                       "config": repr(setup.config)},
-                                                      indent=2) + "\n")
+        writer.write_text(out / "generate.json", json.dumps(
+            {"report": report, "config": repr(setup.config)}, indent=2) + "\n")
     _register_compiled(cl, compiled, flags)
     return Generated(cl, compiled, report)
 

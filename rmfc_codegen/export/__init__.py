@@ -1,9 +1,11 @@
 """Embedded C export of the RMFC (`rmfc export-c`, issue 4): a self-contained C99 package
 with no malloc, no mutable globals and nothing from libc beyond <math.h>.
 
-Once per sample period Ts the caller passes the measurement (qbar, qdbar) and the time t;
-`NAME_step` returns the torque for the period and advances the controller's own state
-z = [qM; qdM; theta; vartheta] to t + Ts (docs/export.md). The subpackage, in the order
+Once per sample period Ts the caller passes the measurement (qbar, qdbar); `NAME_step`
+returns the torque for the period and advances the controller's own state
+z = [qM; qdM; theta; vartheta] and its sample counter k (the time t = k Ts) by one period;
+what it promises for any input (box, plausibility gate, NaN under -ffast-math, aliasing,
+time) is docs/export.md's contract (issue 16). The subpackage, in the order
 the data flows:
 
 - `options`: `ExportOptions`, their bounds (`validate_options`, `ExportOptionsError`), the
@@ -12,6 +14,8 @@ the data flows:
   the reference model, forward Euler for the adaptation), built from `rmfc_codegen.build`'s
   laws: `sampled_step` (the reference) and `embedded_step` (what the C is generated from,
   same bits, laid out for a small work array).
+- `limits`: the plausibility gate's default bounds and the float package's integer time
+  base (`default_limits`, `phase_increments`, `reduced_time`).
 - `ctext`: C text transformations: the tokeniser, top-level items, CasADi kernel fix-ups,
   single precision (`to_single_precision`), C literals and static tables.
 - `packing`: the kernel's work slots placed first-fit by live range (`pack_work`).
@@ -22,6 +26,8 @@ the data flows:
   configuration, theta0, digest and command line of the package.
 - `golden`: the committed `generated/` packages of the paper arm (`update_generated`;
   `python -m rmfc_codegen.export --update-generated`).
+- `resources`: what a step costs (state size, Cortex-M4 stack and text, time estimates)
+  and the export's warnings (`budget_warnings`).
 - `host`: a package compiled for this machine and called through cffi (`HostController`).
 """
 
@@ -64,10 +70,12 @@ from rmfc_codegen.export.options import (
     validate_prefix,
 )
 from rmfc_codegen.export.package import (
+    ExportReport,
     config_for,
     export_arm,
     export_command,
     export_package,
+    export_report,
     is_paper_arm,
     make_theta0,
     options_digest,
@@ -76,6 +84,13 @@ from rmfc_codegen.export.package import (
     write_package,
 )
 from rmfc_codegen.export.packing import pack_work
+from rmfc_codegen.export.resources import (
+    DEFAULT_MAX_STATE_BYTES,
+    CrossFigures,
+    Resources,
+    budget_warnings,
+    cross_figures,
+)
 from rmfc_codegen.export.step import (
     EmbeddedStep,
     embedded_step,
@@ -87,6 +102,7 @@ from rmfc_codegen.export.step import (
 
 __all__ = [
     "C_KEYWORDS",
+    "DEFAULT_MAX_STATE_BYTES",
     "DEFAULT_PREFIX",
     "DEFAULT_SAMPLE_TIME",
     "DEFAULT_SEED",
@@ -98,24 +114,30 @@ __all__ = [
     "PRECISIONS",
     "STATUS_CODES",
     "THETA0_SOURCES",
+    "CrossFigures",
     "EmbeddedStep",
     "ExportError",
     "ExportOptions",
     "ExportOptionsError",
+    "ExportReport",
     "HostController",
     "HostSource",
     "PackageData",
+    "Resources",
     "StepFn",
     "Token",
     "TopItem",
+    "budget_warnings",
     "c_array",
     "c_literal",
     "casadi_kernel",
     "config_for",
+    "cross_figures",
     "embedded_step",
     "export_arm",
     "export_command",
     "export_package",
+    "export_report",
     "generated_files",
     "host_source",
     "initial_z",

@@ -18,7 +18,10 @@ import jinja2
 
 from rmfc_codegen import __version__
 from rmfc_codegen.export.ctext import c_array, c_literal
+from rmfc_codegen.export.limits import JUMP_MARGIN, Q_LIMIT_MARGIN, QD_LIMIT_FACTOR, Limits
 from rmfc_codegen.export.options import STATUS_CODES, ExportOptions
+from rmfc_codegen.export.resources import M4_CLOCK_HZ, M4_FLAGS, Resources
+from rmfc_codegen.export.resources import state_bytes as layout_bytes
 
 EXAMPLE_STEPS = 200  # samples of the example's fixed input sequence
 
@@ -62,8 +65,14 @@ class PackageData:
     vartheta0: tuple[float, ...]
     q0: tuple[float, ...]
     qd0: tuple[float, ...]
+    box: tuple[float, ...]  # beta_max_i, omega_min_i, omega_max_i of each joint
+    mu_floor: float  # firing strengths below it are 0 in the step (step.embedded_step)
+    limits: Limits  # the plausibility gate's bounds (export.limits)
+    phase_steps: tuple[int, ...]  # c_i of limits.phase_increments (float's time base)
+    periods: tuple[float, ...]  # P_i = 2 pi / w_i (limits.reference_periods)
     digest: str
     command: str
+    resources: Resources | None = None  # the package's figures (package.measure_resources)
 
     @property
     def real(self) -> str:
@@ -75,9 +84,30 @@ def real_bytes(d: PackageData) -> int:
     return 4 if d.real == "float" else 8
 
 
-def state_bytes(d: PackageData) -> int:
-    """sizeof(NAME_state) on a 32-bit target (reals, int work, one pointer)."""
-    return real_bytes(d) * (2 * d.n_z + d.sz_w) + 4 * d.sz_iw + 4
+def state_bytes(d: PackageData, pointer_bytes: int = 4) -> int:
+    """sizeof(NAME_state) with `pointer_bytes` pointers (4: Cortex-M4 / ILP32, 8: LP64)."""
+    return layout_bytes(real_bytes(d), d.n_z, d.sz_w, d.sz_iw, pointer_bytes, d.n)
+
+
+def resource_values(r: Resources | None, sample_time: float) -> dict[str, object]:
+    """The figures of `resources` as the templates print them (None: not yet measured)."""
+    if r is None:
+        return {"measured": False, "cross": None}
+    ops = dict(r.operations)
+    return {
+        "measured": True,
+        "host_us": f"{r.host_us:.1f}",
+        "m4_cycles": f"{r.m4_cycles:,.0f}",
+        "m4_us": f"{r.m4_us:,.0f}",
+        "m4_mhz": f"{M4_CLOCK_HZ / 1e6:.0f}",
+        "m4_clock_for_period": f"{r.m4_cycles / sample_time / 1e6:.0f}",
+        "period_text": f"{sample_time:g}",
+        "ops_basic": f"{ops['basic']:,}",
+        "ops_heavy": f"{ops['sqrt'] + ops['div'] + ops['call']:,}",
+        "cross": r.cross,
+        "m4_flags": " ".join(M4_FLAGS),
+        "library_path": " -> ".join(r.cross.library_path) if r.cross else "",
+    }
 
 
 def template_values(d: PackageData) -> dict[str, object]:
@@ -97,7 +127,26 @@ def template_values(d: PackageData) -> dict[str, object]:
         "rule_base": d.options.rule_base,
         "n_theta": d.n_theta,
         "n_z": d.n_z,
-        "sample_time": repr(d.options.sample_time),
+        "sample_time": c_literal(float(d.options.sample_time), prec),
+        "mu_floor": c_literal(d.mu_floor, prec),
+        "theta0_box": [c_literal(v, prec) for v in d.box],
+        "limits": {
+            name: [c_literal(v, prec) for v in getattr(d.limits, name)]
+            for name in ("q_min", "q_max", "qd_max", "dq_max")
+        },
+        "limits_text": {
+            name: ", ".join(f"{v:.6g}" for v in getattr(d.limits, name))
+            for name in ("q_min", "q_max", "qd_max", "dq_max")
+        },
+        "q_margin_pct": f"{100 * Q_LIMIT_MARGIN:g}",
+        "qd_factor": f"{QD_LIMIT_FACTOR:g}",
+        "jump_margin": f"{JUMP_MARGIN:g}",
+        "phase_steps": [f"{c}ULL" for c in d.phase_steps],
+        "periods": [c_literal(v, prec) for v in d.periods],
+        "two_m24": c_literal(2.0**-24, prec),
+        "two_m48": c_literal(2.0**-48, prec),
+        "bits_type": "unsigned int" if prec == "float" else "unsigned long long",
+        "exponent_mask": "0x7F800000U" if prec == "float" else "0x7FF0000000000000ULL",
         "sz_arg": d.sz_arg,
         "sz_res": d.sz_res,
         "sz_iw": d.sz_iw,
@@ -115,9 +164,9 @@ def template_values(d: PackageData) -> dict[str, object]:
         "q0": [c_literal(v, prec) for v in d.q0],
         "qd0": [c_literal(v, prec) for v in d.qd0],
         "state_bytes": state_bytes(d),
+        "state_bytes_lp64": state_bytes(d, 8),
+        **resource_values(d.resources, float(d.options.sample_time)),
         "theta0_bytes": real_bytes(d) * d.n_theta,
-        "stack_pointers": d.sz_arg + d.sz_res,
-        "stack_reals": 3 * d.n,
         "example_steps": EXAMPLE_STEPS,
     }
 

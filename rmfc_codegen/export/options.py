@@ -1,6 +1,6 @@
 """The options of an export and their bounds: `ExportOptions`, the constants of the
 command line (default sample time, prefix, seed, precisions, theta0 sources), the status
-codes of the generated API, and the names a C prefix may not take.
+codes of the generated API, and the names a C prefix may not take (with `names`).
 
 Owns no equation: only the user's input. Every bound that is broken raises
 `rmfc_codegen.errors.ExportOptionsError` naming the option (`--prefix`, `--precision`, ...).
@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 from rmfc_codegen.config import RULE_BASES
 from rmfc_codegen.errors import ExportOptionsError
+from rmfc_codegen.export.names import prefix_problem
 
 DEFAULT_SAMPLE_TIME = 1e-3  # s: the paper's integration step and noise period
 DEFAULT_PREFIX = "rmfc"
@@ -24,9 +25,12 @@ MAX_PREFIX_LENGTH = 31  # C99 guarantees 31 significant characters of external i
 # Status codes of NAME_init / NAME_step (documented in the generated README and header).
 STATUS_CODES = (
     ("OK", 0, "success: tau_out holds the torque, the state advanced by one period"),
-    ("ERR_INPUT", 1, "a measurement, the time or an initial value is NaN or infinite"),
+    ("ERR_INPUT", 1, "a measurement, a bound or an initial value is NaN or infinite"),
     ("ERR_NONFINITE", 2, "the step would make tau or a controller state entry non-finite"),
-    ("ERR_ARGUMENT", 3, "a NULL pointer, or a zeroed state never passed to NAME_init"),
+    ("ERR_ARGUMENT", 3, "a NULL pointer, a zeroed state never passed to NAME_init, or a "
+     "theta0 outside the parameter box, or bounds out of order"),
+    ("ERR_GATE", 4, "a measurement outside the plausibility gate (NAME_limits): q, qd "
+     "or the jump of q since the last accepted sample"),
 )
 
 # C99 keywords: a prefix may not be one of them (nor a <math.h> name, below).
@@ -54,6 +58,11 @@ class ExportOptions:
     rule_base: str = "grid"
     seed: int = DEFAULT_SEED
     theta0: str = "random"  # "nominal": least-squares fit to the arm file's own model
+    # The plausibility gate's bounds, one number per joint (None: `limits.default_limits`).
+    q_min: tuple[float, ...] | None = None
+    q_max: tuple[float, ...] | None = None
+    qd_max: tuple[float, ...] | None = None
+    dq_max: tuple[float, ...] | None = None
 
     @property
     def theta0_text(self) -> str:
@@ -66,7 +75,9 @@ class ExportOptions:
 def validate_prefix(prefix: object) -> str:
     """Return `prefix` if it is a safe C identifier: it names C symbols and file names, so
     only ASCII letters, digits and `_`, starting with a letter (no `_X` / `__` reserved
-    names, no path separators), at most 31 characters, not a keyword or <math.h> name."""
+    names, no path separators), at most 31 characters, not a keyword or <math.h> name, and
+    none of the collisions of `export.names` (a file or target of the package, a standard
+    header, identifiers alike in 31 characters, C99's reserved library names)."""
     if not isinstance(prefix, str) or not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix):
         raise ExportOptionsError(
             f"--prefix: {prefix!r} is not a C identifier (an ASCII letter, then letters, "
@@ -78,6 +89,9 @@ def validate_prefix(prefix: object) -> str:
         raise ExportOptionsError(f"--prefix: {prefix!r} is a reserved C or <math.h> name")
     if prefix.lower().startswith("casadi"):
         raise ExportOptionsError(f"--prefix: {prefix!r} would clash with the CasADi kernel's names")
+    problem = prefix_problem(prefix)  # files, headers, targets, 31 characters (export.names)
+    if problem:
+        raise ExportOptionsError(f"--prefix: {problem}")
     return prefix
 
 

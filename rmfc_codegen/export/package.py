@@ -11,9 +11,10 @@ single precision by `ctext.to_single_precision`), then hands `PackageData` to `f
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +27,25 @@ from rmfc_codegen.errors import ExportOptionsError
 from rmfc_codegen.export.ctext import to_single_precision
 from rmfc_codegen.export.files import PackageData, render_package
 from rmfc_codegen.export.kernel import casadi_kernel
+from rmfc_codegen.export.limits import (
+    LIMIT_FIELDS,
+    Limits,
+    apply_overrides,
+    default_limits,
+    phase_increments,
+    reference_periods,
+)
 from rmfc_codegen.export.options import ExportOptions, validate_options
-from rmfc_codegen.export.step import embedded_step, state_size
+from rmfc_codegen.export.resources import (
+    DEFAULT_MAX_STATE_BYTES,
+    Resources,
+    budget_warnings,
+    cross_figures,
+    operation_counts,
+    state_bytes,
+    time_estimates,
+)
+from rmfc_codegen.export.step import MU_FLOOR, embedded_step, state_size
 from rmfc_codegen.initialise import nominal_theta0, random_theta0
 
 
@@ -37,15 +55,21 @@ def is_paper_arm(arm: object) -> bool:
     return any(mine == arm_to_mapping(paper_arm(nominal=nom)) for nom in (False, True))
 
 
+def arm_joint_ranges(arm: object) -> tuple[tuple[float, float], ...]:
+    """(lower, upper) of each joint: the arm's own position limits where it gives any, else
+    `design.joint_ranges`' defaults (+-pi revolute, +-0.25 m prismatic)."""
+    limits = tuple(getattr(link, "range", None) for link in arm.links)
+    return joint_ranges(arm.joint_types, limits if any(limits) else None)
+
+
 def config_for(arm: object, options: ExportOptions) -> RMFCConfig:
     """The controller configuration of the export: the paper's numbers for the paper's arm
     (with the chosen rule base), else the defaults `rmfc_codegen.design` derives from the
     arm's own joint ranges and model (reference model, labels, open parameters)."""
     if is_paper_arm(arm):
         return paper_config(rule_base=options.rule_base)
-    limits = tuple(getattr(link, "range", None) for link in arm.links)
     try:
-        ranges = joint_ranges(arm.joint_types, limits if any(limits) else None)
+        ranges = arm_joint_ranges(arm)
         config, _, _ = arm_config(derive_dynamics(arm), ranges, rule_base=options.rule_base)
     except (ArmSetupError, ValueError) as exc:
         raise ExportOptionsError(f"arm: no controller configuration: {exc}") from None
@@ -61,6 +85,20 @@ def make_theta0(arm: object, config: RMFCConfig, options: ExportOptions) -> np.n
     return np.asarray(theta0, dtype=float)
 
 
+def parameter_box(config: RMFCConfig) -> tuple[float, ...]:
+    """(beta_max_i, omega_min_i, omega_max_i) of each joint, the box NAME_init checks."""
+    ad = config.adaptation
+    rows = zip(ad.beta_max, ad.omega_min, ad.omega_max, strict=True)
+    return tuple(float(v) for row in rows for v in row)
+
+
+def gate_limits(arm: object, config: RMFCConfig, options: ExportOptions) -> Limits:
+    """The plausibility gate's bounds: `limits.default_limits` from the arm's joint ranges
+    (`design.arm_ranges`), the reference and Ts, with the options' overrides."""
+    defaults = default_limits(arm_joint_ranges(arm), config.reference, float(options.sample_time))
+    return apply_overrides(defaults, {name: getattr(options, name) for name in LIMIT_FIELDS})
+
+
 def options_digest(arm: object, config: RMFCConfig, options: ExportOptions) -> str:
     """sha256 of the arm, the configuration and the options (canonical JSON)."""
     data = {"arm": arm_to_mapping(arm), "config": asdict(config), "options": asdict(options)}
@@ -70,10 +108,16 @@ def options_digest(arm: object, config: RMFCConfig, options: ExportOptions) -> s
 
 def export_command(arm_name: str, options: ExportOptions) -> str:
     """The command line that regenerates the package (the arm's file name, no host path)."""
+    gate = "".join(
+        f" --{name.replace('_', '-')} " + " ".join(repr(float(v)) for v in getattr(options, name))
+        for name in LIMIT_FIELDS
+        if getattr(options, name) is not None
+    )
     return (
         f"rmfc export-c {arm_name} --out DIR --precision {options.precision} "
         f"--sample-time {options.sample_time!r} --prefix {options.prefix} "
         f"--rule-base {options.rule_base} --seed {options.seed} --theta0 {options.theta0}"
+        + gate
     )
 
 
@@ -83,12 +127,13 @@ def package_data(arm: object, arm_name: str, options: ExportOptions) -> PackageD
     config = config_for(arm, options)
     controller = build_controller(config)
     theta0 = make_theta0(arm, config, options)
-    embedded = embedded_step(controller, float(options.sample_time))
+    mu_floor = MU_FLOOR[options.precision]
+    embedded = embedded_step(controller, float(options.sample_time), mu_floor)
     step = embedded.function
     code, kernel, sz_w = casadi_kernel(step)
     if options.precision == "float":
         code = to_single_precision(code)
-    return PackageData(
+    data = PackageData(
         options=options,
         n=controller.n,
         rules=controller.rules,
@@ -105,9 +150,43 @@ def package_data(arm: object, arm_name: str, options: ExportOptions) -> PackageD
         vartheta0=tuple(float(v) for v in config.adaptation.vartheta0),
         q0=tuple(float(v) for v in config.reference.q0),
         qd0=tuple(float(v) for v in config.reference.qd0),
+        box=parameter_box(config),
+        mu_floor=mu_floor,
+        limits=gate_limits(arm, config, options),
+        phase_steps=phase_increments(config.reference, float(options.sample_time)),
+        periods=reference_periods(config.reference),
         digest=options_digest(arm, config, options),
         command=export_command(arm_name, options),
     )
+    return dataclasses.replace(data, resources=measure_resources(data, step))
+
+
+def measure_resources(data: PackageData, step: object) -> Resources:
+    """The package's own figures (`resources`): state size exactly, time from the step's
+    operation count, and (with arm-none-eabi-gcc) Cortex-M4 text and stack, measured on the
+    package rendered without them (the figures are comments and unused macros)."""
+    real = 4 if data.real == "float" else 8
+    counts = operation_counts(step)
+    lp64 = state_bytes(real, data.n_z, data.sz_w, data.sz_iw, 8, data.n)
+    host_us, m4_cycles = time_estimates(counts, data.real, lp64)
+    return Resources(
+        state_bytes_ilp32=state_bytes(real, data.n_z, data.sz_w, data.sz_iw, 4, data.n),
+        state_bytes_lp64=lp64,
+        operations=tuple(counts.items()),
+        host_us=host_us,
+        m4_cycles=m4_cycles,
+        cross=cross_figures(render_package(data), data.options.prefix),
+    )
+
+
+@dataclass(frozen=True)
+class ExportReport:
+    """An export's files (name -> text), its figures and its warnings (not errors: the
+    package is written either way; `resources.budget_warnings`)."""
+
+    files: dict[str, str]
+    resources: Resources
+    warnings: tuple[str, ...]
 
 
 def export_package(arm: object, arm_name: str, options: ExportOptions) -> dict[str, str]:
@@ -141,6 +220,22 @@ def resolve_arm(arm_spec: str) -> tuple[object, Path]:
 def export_arm(arm_spec: str, options: ExportOptions) -> dict[str, str]:
     """`rmfc export-c ARM [options]` without the printing: the options checked, the arm
     resolved (`resolve_arm`), the package as file name -> text (`write_package` writes it)."""
+    return export_report(arm_spec, options).files
+
+
+def export_report(
+    arm_spec: str, options: ExportOptions, max_state_bytes: int = DEFAULT_MAX_STATE_BYTES
+) -> ExportReport:
+    """`export_arm` with the package's figures and warnings: the estimated step longer than
+    the sample period, or NAME_state above `max_state_bytes` (`--max-state-bytes`)."""
     validate_options(options)
+    if isinstance(max_state_bytes, bool) or not isinstance(max_state_bytes, int) or (
+        max_state_bytes <= 0
+    ):
+        raise ExportOptionsError(
+            f"--max-state-bytes: {max_state_bytes!r} must be a positive integer"
+        )
     arm, path = resolve_arm(arm_spec)
-    return export_package(arm, path.name, options)
+    data = package_data(arm, path.name, options)
+    warnings = budget_warnings(data.resources, float(options.sample_time), max_state_bytes)
+    return ExportReport(render_package(data), data.resources, tuple(warnings))

@@ -24,13 +24,14 @@ adds only the layout (chunks, blocks, segments of z_next), no second copy of a l
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
 from rmfc_codegen import laws
-from rmfc_codegen.fuzzy import firing_strengths, phi_term
+from rmfc_codegen.fuzzy import firing_strengths, membership, phi_term
 
 
 def state_size(controller: object) -> int:
@@ -60,8 +61,12 @@ def sampled_step(controller: object, sample_time: float) -> ca.Function:
         controller.adaptation, xbar, qm, qdm, theta, vartheta, t, tau, theta0
     )
     qm_next, qdm_next = rk4_reference(controller.reference, qm, qdm, t, sample_time)
+    theta_lo, theta_hi, vartheta_hi = _box_vectors(controller)
     z_next = ca.vertcat(
-        qm_next, qdm_next, theta + sample_time * theta_dot, vartheta + sample_time * vartheta_dot
+        qm_next,
+        qdm_next,
+        clamp(theta + sample_time * theta_dot, theta_lo, theta_hi),
+        clamp(vartheta + sample_time * vartheta_dot, -vartheta_hi, vartheta_hi),
     )
     return ca.Function(
         "step",
@@ -71,6 +76,44 @@ def sampled_step(controller: object, sample_time: float) -> ca.Function:
         ["z_next", "tau"],
         {"cse": True},
     )
+
+
+def clamp(x: ca.MX, lower: object, upper: object) -> ca.MX:
+    """min(upper, max(lower, x)) component-wise (issue 16, item 1): the discrete update kept
+    in its box whatever the input. In this argument order the exported C's comparisons
+    (`ctext.HELPER_BODIES`: `x>y ? x : y`) pass a NaN x through, so the step's finite check
+    still sees it; for finite x the result is exact (a select), the same bits everywhere."""
+    return ca.fmin(upper, ca.fmax(lower, x))
+
+
+def clamp_bounds(box: tuple[float, float], eps_theta: float) -> tuple[float, float]:
+    """The box of the discrete update: [lower - eps_theta, upper + eps_theta], the band the
+    continuous projection keeps (`laws.projection`: its derivative is 0 from eps_theta out)."""
+    return box[0] - eps_theta, box[1] + eps_theta
+
+
+def theta_box(controller: object) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of the whole state z that the step keeps (`clamp`): -inf / inf for
+    qM and qdM, the boxes plus eps_theta for theta and vartheta (issue 16, item 1)."""
+    theta_lo, theta_hi, vartheta_hi = (np.asarray(v).ravel() for v in _box_vectors(controller))
+    free = np.full(2 * controller.n, np.inf)
+    return (np.concatenate([-free, theta_lo, -vartheta_hi]),
+            np.concatenate([free, theta_hi, vartheta_hi]))
+
+
+def _box_vectors(controller: object) -> tuple[ca.DM, ca.DM, ca.DM]:
+    """(lower, upper) of theta, joint-major like z (beta_i: N, omega_i: N + 1), and the
+    upper bound of vartheta, each widened by eps_theta (`clamp_bounds`)."""
+    ad, rules = controller.config.adaptation, controller.rules
+    lower, upper = [], []
+    for i in range(controller.n):
+        beta_box, omega_box = laws.parameter_boxes(ad, i)
+        for box, count in ((beta_box, rules), (omega_box, rules + 1)):
+            lo, hi = clamp_bounds(box, ad.eps_theta)
+            lower += [lo] * count
+            upper += [hi] * count
+    vmax = [clamp_bounds((-v, v), ad.eps_theta)[1] for v in ad.vartheta_max]
+    return ca.DM(lower), ca.DM(upper), ca.DM(vmax)
 
 
 def _inline(f: ca.Function, *args: ca.MX) -> list[ca.MX]:
@@ -108,10 +151,37 @@ def initial_z(controller: object, theta0: np.ndarray) -> np.ndarray:
 
 MAX_CHUNK = 8  # rules per call of the parameter-update kernel (straight-line SX code)
 
+# Floor of the firing strengths, a parameter of the embedded step (issue 18, item 6): every
+# membership degree and every partial product of the rule grid below it is taken as 0, so
+# each value the step computes from them is 0 or at least floor^2, a normal number, and the
+# step's speed does not depend on the FPU's flush-to-zero mode (far from the rule centres
+# the firing strengths of a float step underflow into subnormals: 3x slower on x86). Float:
+# 2^-62 (floor^2 = 4.7e-38 > FLT_MIN = 1.2e-38); the terms dropped change phi by at most
+# N sqrt(floor) = 3e-7 at N = 625 and fhat, ghat by N floor |theta|. Double: 0, no floor,
+# so that the double step keeps the bits of `sampled_step` (a double firing strength
+# underflows only beyond (x - m)^2 / a = 708 for every rule, far outside the universe).
+MU_FLOOR = {"float": 2.0**-62, "double": 0.0}
+
+
+def min_exponent(floor: float) -> float:
+    """The clamp of the Gaussians' exponent for `floor` > 0: floor(ln floor) - 1 (-44 for
+    2^-62), so exp(clamp) < floor / e is still normal (7.8e-20 in float) and is floored to
+    0 right after: every exponent the floor would zero anyway stops there, and exp never
+    returns a subnormal (it did for (x - m)^2 / a > 87.3 in float: 20 subnormal results
+    and 20 comparisons on them per step at x = (2.9, -2.9, 2.9, -2.9), issue 18)."""
+    return float(math.floor(math.log(floor))) - 1.0
+
 
 @dataclass(frozen=True, eq=False)
 class EmbeddedStep:
     """The step as the firmware runs it: `function(z, xbar, t, theta0) -> (tau, seg_0, ..)`.
+
+    t has one entry per joint, the time at which joint i's reference input v_i is evaluated
+    (issue 16, item 5): the exported C passes t = k Ts to every joint in double (the same
+    bits as `sampled_step` at t), and in float t modulo the period 2 pi / w_i of v_i, from
+    the integer sample counter k (`reduced_time`), so the sine's argument stays below
+    2 pi + phase_i however long the controller runs. A scalar t (CasADi repeats it) is the
+    step of `sampled_step`.
 
     Output 0 is tau; output k >= 1 is the slice `segments[k - 1] = (start, length)` of
     z_next, written by the kernel straight into NAME_state.z_next (the segments cover z
@@ -142,14 +212,16 @@ def parameter_update(
     The derivative is `laws.parameter_derivative`, as in the controller's adaptation law
     (`rmfc_codegen.controller.adaptation_law`: `laws.parameter_rate_raw` with the gains of
     `laws.adaptation_gains`, then `laws.projection`), so the same operations in the same
-    order and the same bits as `sampled_step`."""
-    return v + ts * laws.parameter_derivative(v, v0, m, a, b, box[0], box[1], ad.eps_theta)
+    order and the same bits as `sampled_step`; then `clamp`ed into the box plus eps_theta."""
+    new = v + ts * laws.parameter_derivative(v, v0, m, a, b, box[0], box[1], ad.eps_theta)
+    return clamp(new, *clamp_bounds(box, ad.eps_theta))
 
 
 class _BlockKernels:
     """One switch per parameter box: if the joint adapts (gate 1), the chunked update
-    mapped over the rules, else a copy (inside the dead zone the update is exactly theta,
-    `laws.dead_zone`), so a joint in its dead zone costs a copy instead of ~15 passes."""
+    mapped over the rules, else a clamped copy (inside the dead zone the update is exactly
+    theta, `laws.dead_zone`, then `clamp`ed as the update is), so a joint in its dead zone
+    costs a copy instead of ~15 passes."""
 
     def __init__(self, rules: int, ad, ts: float):
         self.rules, self.ad, self.ts = rules, ad, ts
@@ -163,7 +235,8 @@ class _BlockKernels:
         a, b = ca.SX.sym("a"), ca.SX.sym("b")
         new = parameter_update(v, v0, m, a, b, box, self.ad, self.ts)
         update = ca.Function(f"theta_update{j}", [v, v0, m, a, b], [new])
-        keep = ca.Function(f"theta_keep{j}", [v, v0, m, a, b], [v])
+        kept = clamp(v, *clamp_bounds(box, self.ad.eps_theta))  # the update's clamp alone
+        keep = ca.Function(f"theta_keep{j}", [v, v0, m, a, b], [kept])
         self.functions.update({update.name(): update, keep.name(): keep})
         if count > 1:  # serial map: a C loop over the chunks, each call on k rules
             update, keep = update.map(count, "serial"), keep.map(count, "serial")
@@ -187,7 +260,32 @@ def as_chunks(x: ca.MX, k: int) -> ca.MX:
     return ca.reshape(x, k, x.numel() // k)
 
 
-def embedded_step(controller: object, sample_time: float) -> EmbeddedStep:
+def floored(x: ca.MX, floor: float) -> ca.MX:
+    """x where x >= floor, else exactly 0 (a select in C, no arithmetic on a subnormal)."""
+    return ca.if_else(x >= floor, x, 0)
+
+
+def floored_firing_strengths(xbar: ca.MX, labels, base, floor: float) -> list[ca.MX]:
+    """`fuzzy.firing_strengths` with every membership and partial product floored
+    (`MU_FLOOR`), the Gaussians' exponent clamped at `min_exponent(floor)` first so that
+    exp never underflows; floor 0: exactly `fuzzy.firing_strengths` (the same graph)."""
+    if floor == 0:
+        return firing_strengths(xbar, labels, base)
+    cache: dict[tuple[int, ...], ca.MX] = {}
+    low = min_exponent(floor)
+    for inputs in base.inputs:
+        if inputs in cache:
+            continue
+        out = floored(membership(xbar[inputs[0]], labels[inputs[0]], low), floor)
+        for k in inputs[1:]:  # fuzzy.kron_vectors, one outer product per input
+            v = floored(membership(xbar[k], labels[k], low), floor)
+            outer = ca.mtimes(v, out.T)
+            out = floored(ca.reshape(outer, outer.numel(), 1), floor)
+        cache[inputs] = out
+    return [cache[inputs] for inputs in base.inputs]
+
+
+def embedded_step(controller: object, sample_time: float, mu_floor: float = 0.0) -> EmbeddedStep:
     """The step of `sampled_step`, formulated for a small work array (docs/export.md).
 
     Same equations, same floating-point operations in the same order (so the same bits as
@@ -196,12 +294,13 @@ def embedded_step(controller: object, sample_time: float) -> EmbeddedStep:
     omega_i[N]); theta advances block by block through a small kernel mapped over chunks of
     k rules, each block written straight into z_next, so no N-vector of the adaptation
     law is live beyond one chunk; a joint inside its dead zone skips its update (a copy).
+    `mu_floor` > 0 floors the firing strengths (`MU_FLOOR`; 0: the bits of `sampled_step`).
     """
     config, n, rules = controller.config, controller.n, controller.rules
     n_th, ad, ts = controller.n_theta, config.adaptation, float(sample_time)
     z = ca.MX.sym("z", state_size(controller))
     xbar = ca.MX.sym("xbar", 2 * n)
-    t = ca.MX.sym("t")
+    t = ca.MX.sym("t", n)  # each joint's reference time (`time_inputs`)
     theta0 = ca.MX.sym("theta0", n * n_th)
     qm, qdm = z[:n], z[n : 2 * n]
     theta, vartheta = z[2 * n : 2 * n + n * n_th], z[2 * n + n * n_th :]
@@ -220,7 +319,8 @@ def embedded_step(controller: object, sample_time: float) -> EmbeddedStep:
     # rmfc_codegen.controller.controller_terms, with mu as a k x N/k matrix (a reshape of
     # the Kronecker product, no copy); dot and norm_1 run over the nonzeros in memory order
     # either way.
-    mu = [as_chunks(m, k) for m in firing_strengths(xbar, config.labels, controller.rule_base)]
+    strengths = floored_firing_strengths(xbar, config.labels, controller.rule_base, mu_floor)
+    mu = [as_chunks(m, k) for m in strengths]
     phis = [phi_term(m) for m in mu]
     phi = ca.vertcat(*phis) if not controller.rule_base.shared else ca.repmat(phis[0], n, 1)
     s = laws.sliding_variable(qbar - qm, qdbar - qdm, controller.P)
@@ -268,8 +368,12 @@ def embedded_step(controller: object, sample_time: float) -> EmbeddedStep:
         vartheta_dot = laws.projection(
             vartheta[i], raw_vartheta, -ad.vartheta_max[i], ad.vartheta_max[i], ad.eps_theta
         )
-        vartheta_next.append(vartheta[i] + ts * vartheta_dot)
-    qm_next, qdm_next = rk4_reference(controller.reference, qm, qdm, t, ts)
+        vmax = clamp_bounds((-ad.vartheta_max[i], ad.vartheta_max[i]), ad.eps_theta)
+        vartheta_next.append(clamp(vartheta[i] + ts * vartheta_dot, *vmax))
+    qm_s, qdm_s = ca.MX.sym("qM", n), ca.MX.sym("qdM", n)
+    rates = laws.reference_model(qm_s, qdm_s, t, config.reference)
+    reference = ca.Function("reference_n", [qm_s, qdm_s, t], list(rates))
+    qm_next, qdm_next = rk4_reference(reference, qm, qdm, t, ts)
     outputs += [ca.vertcat(*vartheta_next), qm_next, qdm_next]
     segments += [(2 * n + n * n_th, n), (0, n), (n, n)]
     function = ca.Function("step", [z, xbar, t, theta0], outputs, {"cse": True})

@@ -1,0 +1,401 @@
+"""A linearly implicit integrator of the closed loop for its one stiff block: ROS2, the
+2-stage Rosenbrock-W method of Verwer, Spee, Blom and Hundsdorfer (SIAM J. Sci. Comput. 20,
+1999), gamma = 1 + 1/sqrt(2), L-stable, order 2 with any approximation W of I - gamma h J.
+
+Why: inside the boundary layer of tanh(s_i phi_i / eps) (eq. 15's robust term
+a_LR_i phi_i = vartheta_i tanh(s_i phi_i / eps) phi_i, s_i = b^T P_i e_i) the closed loop
+has one fast pole per joint, 1e4-8e5 /s along the paper's runs, far outside classical RK4's
+stability interval (|lambda h| <= 2.785) at any step that is cheap. Everything else (the
+adaptation's 2 500 states, the reference model) is slow.
+
+The step (autonomous form, t a state with zero Jacobian column; this keeps order 2 because
+ROS2 is a W-method):
+
+    W k1 = f(x_n, t_n)
+    W k2 = f(x_n + h k1, t_n + h) - 2 k1
+    x_{n+1} = x_n + (3/2) h k1 + (1/2) h k2,        W = I - gamma h J.
+
+J is zero outside the plant rows and columns (q, qd); there it is the derivative of
+[qd; qdd] through the stiff term only (`stiff_terms`):
+
+    d qdd / d q  = B diag(a),  d qdd / d qd = B diag(d),  B = d qdd / d tau (= H(q)^-1),
+    a_i = p21_i dtau_i/ds_i,  d_i = p22_i dtau_i/ds_i,
+    dtau_i/ds_i = -vartheta_i phi_i^2 (1 - tanh^2(s_i phi_i / eps)) / (eps ghat_i)   (eq. 15).
+
+So W is the identity on the adaptive and reference states (there ROS2 is Heun's explicit
+trapezoidal rule, x + h/2 (f0 + f1)) and each stage solves one n x n system
+(`plant_solve`). Per step: two rhs evaluations and one controller evaluation (which also
+gives the step's tau and ghat), against RK4's four rhs evaluations.
+
+Backends (`run_vm`, `run_compiled`) evaluate the same interval Function (`interval_fn`: the
+steps of one output period, the record at its start, and tau's mean, min and max over the
+period's steps), by CasADi's VM or as generated C compiled by cffi.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass, replace
+
+import casadi as ca
+import numpy as np
+
+from rmfc_codegen.build import ClosedLoop, as_plant, controller_terms, disturbance
+from rmfc_codegen.c_model import GeneratedModel, GenerateOptions
+from rmfc_codegen.c_source import (
+    casadi_source,
+    dependency_span,
+    function_spec,
+    with_c_work,
+    work_sizes,
+)
+from rmfc_codegen.compile import CompiledModel, load, simulation_flags
+from rmfc_codegen.driver import TEMPLATES, complement
+from rmfc_codegen.generate import box_function, layout_of, renamed
+from rmfc_codegen.run_plan import Plan, TauAccumulator, TauRun
+
+# ROS2's gamma (Verwer et al. 1999): 1 + 1/sqrt(2) makes the method L-stable.
+GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
+# Steps per cffi call of the compiled ROS2 loop (about 0.1 s of wall time at n = 2).
+COMPILED_CHUNK_STEPS = 4000
+# Prefix of the generated C of the ROS2 integrator (its own translation unit).
+STIFF_PREFIX = "rmfc_ros2"
+
+
+@dataclass(frozen=True, eq=False)
+class StiffLoop:
+    """A closed loop with what ROS2 needs: `terms(x, t, noise, p) -> (a, d, B, tau, ghat)`
+    (the factors of J's plant block, see the module docstring) and the rhs it integrates
+    (the VM formulation, or the one for generated C with `codegen`)."""
+
+    cl: ClosedLoop
+    terms: ca.Function
+    rhs: ca.Function
+    codegen: bool
+
+
+def stiff_terms(cl: ClosedLoop, plant: object, *, fused: bool = False) -> ca.Function:
+    """(x, t, noise, p) -> (a, d, B, tau, ghat): J's plant block through eq. 15's robust term
+    (module docstring), tau and ghat of eq. 15 at x. `plant` as in `build.as_plant` (the
+    closed loop's own plant: B = d qdd / d tau of the real arm)."""
+    ctl, config = cl.controller, cl.config
+    n = config.n
+    x = ca.MX.sym("x", cl.n_x)
+    t = ca.MX.sym("t")
+    noise = ca.MX.sym("noise", 2 * n)
+    p = ca.MX.sym("p", cl.n_p)
+    q, qd = x[cl.q], x[cl.qd]
+    terms = controller_terms(
+        ca.vertcat(q, qd) + noise, x[cl.qM], x[cl.qdM], x[cl.theta], x[cl.vartheta], t,
+        config, ctl.rule_base, ctl.P, fused_sums=fused,
+    )
+    eps = config.adaptation.eps
+    dtau_ds = -x[cl.vartheta] * terms.phi**2 * (1 - terms.varphi**2) / (eps * terms.ghat)
+    accel = as_plant(plant)
+    qs, qds, tau_s, ts = (ca.MX.sym(k, m) for k, m in (("q", n), ("qd", n), ("tau", n), ("t", 1)))
+    b_fn = ca.Function("b", [qs, qds, tau_s, ts],
+                       [ca.jacobian(accel(qs, qds, tau_s, ts), tau_s)])
+    b = b_fn(q, qd, terms.tau + disturbance(qd, t, config.disturbance, n), t)
+    a = ca.DM(ctl.P[:, 1, 0]) * dtau_ds
+    d = ca.DM(ctl.P[:, 1, 1]) * dtau_ds
+    return ca.Function(
+        "stiff_terms", [x, t, noise, p], [a, d, b, terms.tau, terms.ghat],
+        ["x", "t", "noise", "p"], ["a", "d", "B", "tau", "ghat"],
+    )
+
+
+def stiff_loop(cl: ClosedLoop, plant: object, *, codegen: bool = False) -> StiffLoop:
+    """The closed loop with its stiff terms; `codegen`: the Functions formulated for
+    generated C (fused rule sums, `build.ClosedLoop.rhs_codegen`; the same bits)."""
+    rhs = cl.rhs_codegen if codegen and cl.rhs_codegen is not None else cl.rhs
+    return StiffLoop(cl, stiff_terms(cl, plant, fused=codegen), rhs, codegen)
+
+
+def solve_small(m: ca.MX, b: ca.MX) -> ca.MX:
+    """m^-1 b for a small dense n x n m by Gaussian elimination without pivoting, unrolled
+    (n is the number of joints). Safe for ROS2's plant matrix: it is similar by a positive
+    diagonal to I + c D^1/2 H^-1 D^1/2 (symmetric positive definite), so every leading
+    principal minor is positive (`plant_solve`)."""
+    n = m.shape[0]
+    rows = [[m[i, j] for j in range(n)] for i in range(n)]
+    rhs = [b[i] for i in range(n)]
+    for k in range(n):
+        for i in range(k + 1, n):
+            f = rows[i][k] / rows[k][k]
+            rows[i] = [rows[i][j] - f * rows[k][j] for j in range(n)]
+            rhs[i] = rhs[i] - f * rhs[k]
+    out = [None] * n
+    for i in reversed(range(n)):
+        acc = rhs[i]
+        for j in range(i + 1, n):
+            acc = acc - rows[i][j] * out[j]
+        out[i] = acc / rows[i][i]
+    return ca.vertcat(*out)
+
+
+def plant_solve(r1: ca.MX, r2: ca.MX, a: ca.MX, d: ca.MX, b: ca.MX, c: float) -> tuple:
+    """(u, v) solving W [u; v] = [r1; r2] on the plant block, W = [[I, -c I], [-c B diag(a),
+    I - c B diag(d)]] (c = gamma h): v = (I - c B diag(d + c a))^-1 (r2 + c B (a * r1)),
+    u = r1 + c v."""
+    n = r1.shape[0]
+    m = ca.DM.eye(n) - c * b * ca.repmat((d + c * a).T, n, 1)
+    v = solve_small(m, r2 + c * ca.mtimes(b, a * r1))
+    return r1 + c * v, v
+
+
+def ros2_step(sl: StiffLoop, step: float) -> ca.Function:
+    """One ROS2 step (module docstring): (x, t, noise, p) -> (x_next, tau, ghat), tau and
+    ghat of eq. 15 at the step's start."""
+    cl = sl.cl
+    n = cl.config.n
+    x = ca.MX.sym("x", cl.n_x)
+    t = ca.MX.sym("t")
+    nz = ca.MX.sym("noise", 2 * n)
+    p = ca.MX.sym("p", cl.n_p)
+    h, c = step, GAMMA * step
+    a, d, b, tau, ghat = sl.terms(x, t, nz, p)
+    plant = slice(cl.q.start, cl.qd.stop)
+    if plant != slice(0, 2 * n):
+        raise ValueError(f"ROS2 needs [q; qd] first in x, has {plant}")
+
+    # W is the identity outside the plant block: there the step is Heun's rule,
+    # x + h/2 (f0 + f1), formed without the plant's k's (fewer passes over x).
+    xp, xr = x[: 2 * n], x[2 * n :]
+    f0 = sl.rhs(x, t, nz, p)
+    u1, v1 = plant_solve(f0[:n], f0[n : 2 * n], a, d, b, c)
+    k1p, f0r = ca.vertcat(u1, v1), f0[2 * n :]
+    f1 = sl.rhs(ca.vertcat(xp + h * k1p, xr + h * f0r), t + h, nz, p)
+    r2 = f1[: 2 * n] - 2 * k1p
+    u2, v2 = plant_solve(r2[:n], r2[n:], a, d, b, c)
+    x_next = ca.vertcat(xp + (1.5 * h) * k1p + (0.5 * h) * ca.vertcat(u2, v2),
+                        xr + (0.5 * h) * (f0r + f1[2 * n :]))
+    return ca.Function(
+        "ros2_step", [x, t, nz, p], [x_next, tau, ghat], ["x", "t", "noise", "p"],
+        ["x_next", "tau", "ghat"],
+    )
+
+
+def interval_fn(sl: StiffLoop, step: float, every: int) -> ca.Function:
+    """One output interval of `every` ROS2 steps: (x, box_max, t_row (1 x every), noise_cols
+    (2n x every), p) -> (x_end, box_max_end, record, tau_mean, tau_min, tau_max, taus).
+    record = [q; qd; qM; qdM; vartheta; tau; ghat] at the interval's start (the layout of
+    `simulate`'s records); tau_* over the tau of eq. 15 at the start of each step of the
+    interval (taus, n x every); box_max the running max of the box violation after every
+    step."""
+    cl = sl.cl
+    n = cl.config.n
+    one = ros2_step(sl, step)
+    x = ca.MX.sym("x", cl.n_x)
+    bmax = ca.MX.sym("box_max")
+    t = ca.MX.sym("t")
+    nz = ca.MX.sym("noise", 2 * n)
+    p = ca.MX.sym("p", cl.n_p)
+    x_next, tau, ghat = one(x, t, nz, p)
+    acc = ca.Function(
+        "ros2_acc", [x, bmax, t, nz, p],
+        [x_next, ca.fmax(bmax, cl.box_violation(x_next)), tau, ghat],
+    )
+    inner = acc.mapaccum("steps", every, [0, 1], [0, 1], {"base": -1}) if every > 1 else acc
+    t_row = ca.MX.sym("t_row", 1, every)
+    nz_cols = ca.MX.sym("noise_cols", 2 * n, every)
+    xs, bs, taus, ghats = inner(x, bmax, t_row, nz_cols, p)
+    record = ca.vertcat(x[: 4 * n], x[cl.vartheta], taus[:, 0], ghats[:, 0])
+    tau_min = ca.vertcat(*[ca.mmin(taus[i, :]) for i in range(n)])
+    tau_max = ca.vertcat(*[ca.mmax(taus[i, :]) for i in range(n)])
+    return ca.Function(
+        "ros2_interval", [x, bmax, t_row, nz_cols, p],
+        [xs[:, -1], bs[:, -1], record, ca.sum2(taus) / every, tau_min, tau_max, taus],
+        ["x", "box_max", "t", "noise", "p"],
+        ["x_end", "box_max_end", "record", "tau_mean", "tau_min", "tau_max", "taus"],
+    )
+
+
+def chunk_fn(interval: ca.Function, samples: int) -> ca.Function:
+    """`samples` output intervals of `interval` in one call (x and box_max accumulated; the
+    per-interval outputs stacked as columns)."""
+    many = interval.mapaccum("intervals", samples, [0, 1], [0, 1], {"base": -1})
+    ins = [ca.MX.sym(interval.name_in(i), interval.size1_in(i),
+                     interval.size2_in(i) * (samples if i in (2, 3) else 1))
+           for i in range(interval.n_in())]
+    return ca.Function("ros2_chunk", ins, many(*ins), interval.name_in(), interval.name_out())
+
+
+def _run(call_chunk, call_one, cl: ClosedLoop, plan: Plan, per_chunk: int,
+         every_step: bool) -> TauRun:
+    """Loop over chunks of `per_chunk` intervals (then single intervals for the rest)."""
+    every = plan.output_every
+    intervals = plan.steps // every
+    x = np.asarray(plan.x0, dtype=float)
+    bmax = float(cl.box_violation(x))
+    n = cl.config.n
+    rows = (7 * n, n, n, n, n)  # record, tau_mean, tau_min, tau_max, taus
+    outs: list[list[np.ndarray]] = [[] for _ in range(5)]
+    done = 0
+    while done < intervals:
+        count = per_chunk if intervals - done >= per_chunk else 1
+        k = np.arange(done * every, (done + count) * every)
+        t_row = (plan.t0 + k * plan.step)[None, :]
+        nz = plan.noise[k // plan.steps_per_noise].T
+        res = (call_chunk if count == per_chunk else call_one)(x, bmax, t_row, nz, plan.theta0)
+        # the chunk returns the state after each interval: keep the last
+        x = np.asarray(res[0]).ravel(order="F")[-cl.n_x :]
+        bmax = float(np.asarray(res[1]).ravel(order="F")[-1])
+        for j in range(5):  # column-major, as CasADi stores a dense matrix
+            flat = np.asarray(res[2 + j]).ravel(order="F")
+            outs[j].append(flat.reshape(rows[j], -1, order="F"))
+        done += count
+    acc = TauAccumulator(n, every, every_step)
+    acc.add(np.hstack(outs[4]).T)
+    return acc.run(np.hstack(outs[0]), x, bmax)
+
+
+_VM_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _vm_functions(cl: ClosedLoop, plant: object, step: float, every: int, per_chunk: int):
+    per_loop = _VM_CACHE.setdefault(cl, {})
+    key = (step, every, per_chunk)
+    if key not in per_loop:
+        one = interval_fn(stiff_loop(cl, plant), step, every)
+        per_loop[key] = (chunk_fn(one, per_chunk), one)
+    return per_loop[key]
+
+
+def run_vm(cl: ClosedLoop, plant: object, plan: Plan, every_step: bool = False,
+           per_chunk: int = 10) -> TauRun:
+    """ROS2 in CasADi's VM."""
+    chunk, one = _vm_functions(cl, plant, plan.step, plan.output_every, per_chunk)
+    return _run(chunk, one, cl, plan, per_chunk, every_step)
+
+
+_COMPILED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def stage_functions(sl: StiffLoop, step: float, prefix: str) -> dict[str, ca.Function]:
+    """The pieces of one ROS2 step for the compiled loop (templates/ros2_driver.c.j2), each
+    (x, t, noise, p) unless stated: `k1` -> (f0, k1 (plant block), tau, ghat, a, d, B), the
+    rhs and the stiff terms at the step's start with their controller terms shared (CSE);
+    `k1_still`, the same with rhs_still's part of f0 (every gate 0); `rhs`, `rhs_still`,
+    `gates` (build.ClosedLoop); `solve(r, a, d, B) -> k`, the plant block's W^-1 r
+    (`plant_solve`); `box(x)`."""
+    cl, c = sl.cl, GAMMA * step
+    n = cl.config.n
+    x, t = ca.MX.sym("x", cl.n_x), ca.MX.sym("t")
+    nz, p = ca.MX.sym("noise", 2 * n), ca.MX.sym("p", cl.n_p)
+    args = [x, t, nz, p]
+    a, d, b, tau, ghat = sl.terms.call(args, True, False)
+    outs = {}
+    for key, rhs in (("k1", sl.rhs), ("k1_still", cl.rhs_still)):
+        f0 = rhs.call(args, True, False)[0]
+        k1 = ca.vertcat(*plant_solve(f0[:n], f0[n : 2 * n], a, d, b, c))
+        outs[key] = ca.Function(f"{prefix}_{key}", args, [f0, k1, tau, ghat, a, d, b],
+                                ["x", "t", "noise", "p"],
+                                ["f0", "k1", "tau", "ghat", "a", "d", "B"], {"cse": True})
+    r, av, dv, bm = (ca.MX.sym(k, m, w) for k, m, w in
+                     (("r", 2 * n, 1), ("a", n, 1), ("d", n, 1), ("B", n, n)))
+    solve = ca.Function(f"{prefix}_solve", [r, av, dv, bm],
+                        [ca.vertcat(*plant_solve(r[:n], r[n:], av, dv, bm, c))],
+                        ["r", "a", "d", "B"], ["k"])
+    return {**outs, "rhs": renamed(sl.rhs, f"{prefix}_rhs"),
+            "rhs_still": renamed(cl.rhs_still, f"{prefix}_rhs_still"),
+            "gates": renamed(cl.gates, f"{prefix}_gates"), "solve": solve,
+            "box": box_function(cl, n, f"{prefix}_box")}
+
+
+def generate_ros2(cl: ClosedLoop, plant: object, step: float) -> GeneratedModel:
+    """C of the stage functions (`stage_functions`, formulated for generated C) and the loop
+    `<STIFF_PREFIX>_drive` (templates/ros2_driver.c.j2) as one translation unit. Needs the
+    closed loop's dead-zone gates (`build.ClosedLoop.gates`, `rhs_still`)."""
+    p = STIFF_PREFIX
+    lay = layout_of(cl)
+    if not lay.gated:
+        raise ValueError("the compiled ROS2 loop needs the closed loop's dead-zone gates")
+    funcs = stage_functions(stiff_loop(cl, plant, codegen=True), step, p)
+    options = GenerateOptions(prefix=p)
+    body = casadi_source(funcs, options)
+    sizes = work_sizes(body)
+    specs = {k: with_c_work(function_spec(f), sizes) for k, f in funcs.items()}
+    n, nx, ci = lay.n, lay.n_x, options.casadi_int
+    spans = lay.gated
+    rest = complement(spans, nx)
+    n_rest = nx - sum(b - a for a, b in spans)
+    still_copies, pos = [], 0  # rhs_still's output is the rest of xdot in order
+    for lo_, hi_ in rest:
+        still_copies.append((lo_, hi_, pos - lo_))
+        pos += hi_ - lo_
+    lo, hi = dependency_span(funcs["box"], nx)
+    w_off = 3 * nx + n_rest + 12 * n + n * n + 2 * len(spans)  # the template's work layout
+    drive = TEMPLATES.get_template("ros2_driver.c.j2").render(
+        P=p, n=n, nx=nx, n_nz=2 * n, n_p=lay.n_p, vt=lay.vartheta[0], n_rest=n_rest,
+        n_g=len(spans), n_work=w_off + max(f.sz_w for f in specs.values()),
+        sz_arg=max(f.sz_arg for f in specs.values()),
+        sz_res=max(f.sz_res for f in specs.values()),
+        sz_iw=max([f.sz_iw for f in specs.values()] + [1]),
+        spans=[(j, a, b) for j, (a, b) in enumerate(spans)], still_copies=still_copies,
+        rest_np=[(max(a, 2 * n), b) for a, b in rest if b > 2 * n], lo=lo, hi=hi,
+        box_rest=[(max(a, lo), min(b, hi)) for a, b in rest if max(a, lo) < min(b, hi)],
+    )
+    cdef = "".join(
+        f"int {p}_{k}(const double** arg, double** res, {ci}* iw, double* w, int mem);\n"
+        for k in funcs
+    ) + (
+        f"{ci} {p}_drive_work_size(void);\n{ci} {p}_drive_iwork_size(void);\n"
+        f"{ci} {p}_drive(double* x, double t0, double h, {ci} k0, {ci} n_steps, "
+        f"const double* noise, {ci} n_noise, {ci} steps_per_noise, const double* p, "
+        f"{ci} output_every, double* rec, double* tau_mean, double* tau_min, double* tau_max, "
+        f"double* taus, double* box_max, double* work, {ci}* iwork);\n"
+    )
+    return GeneratedModel(prefix=p, source=body + drive, cdef=cdef,
+                          functions=tuple(specs.values()), layout=lay, casadi_int=ci)
+
+
+def compiled_ros2(cl: ClosedLoop, plant: object, step: float) -> CompiledModel:
+    """`generate_ros2` compiled (simulation flags), once per closed loop and step in a
+    process; the disk cache of `rmfc_codegen.compile` makes it once per machine."""
+    per_loop = _COMPILED.setdefault(cl, {})
+    key = (step, simulation_flags())
+    if key not in per_loop:
+        per_loop[key] = load(generate_ros2(cl, plant, step), simulation_flags())
+    return per_loop[key]
+
+
+def run_compiled(cl: ClosedLoop, plant: object, plan: Plan, every_step: bool = False,
+                 chunk_steps: int = COMPILED_CHUNK_STEPS) -> TauRun:
+    """ROS2 as generated C (`<STIFF_PREFIX>_drive`), one cffi call per chunk of output
+    periods (about `chunk_steps` steps); tau's statistics from each chunk's every-step tau
+    (`run_plan.TauAccumulator`; the driver's own per-period mean, min and max are its
+    check, tests/test_stiff.py)."""
+    cm = compiled_ros2(cl, plant, plan.step)
+    lib, p, n = cm.lib, STIFF_PREFIX, cl.config.n
+    every = plan.output_every
+    periods = plan.steps // every
+    x = np.array(plan.x0, dtype=float)
+    noise = np.ascontiguousarray(plan.noise, dtype=float)
+    theta0 = np.ascontiguousarray(plan.theta0, dtype=float)
+    rec = np.zeros((periods, 7 * n))
+    mean, lo, hi = (np.zeros((periods, n)) for _ in range(3))
+    per_call = max(1, chunk_steps // every)
+    taus = np.zeros((per_call * every, n))
+    box_max = np.array([float(cl.box_violation(x))])
+    work = np.zeros(int(getattr(lib, f"{p}_drive_work_size")()))
+    iwork = np.zeros(int(getattr(lib, f"{p}_drive_iwork_size")()), dtype=cm.int_dtype)
+    ci = cm.model.casadi_int
+    drive = getattr(lib, f"{p}_drive")
+    acc = TauAccumulator(n, every, every_step)
+    done = 0
+    while done < periods:
+        count = min(per_call, periods - done)
+        k0 = done * every
+        written = drive(
+            cm.ptr(x), plan.t0, plan.step, k0, count * every, cm.ptr(noise), noise.shape[0],
+            plan.steps_per_noise, cm.ptr(theta0), every, cm.ptr(rec[done:]),
+            cm.ptr(mean[done:]), cm.ptr(lo[done:]), cm.ptr(hi[done:]), cm.ptr(taus),
+            cm.ptr(box_max), cm.ptr(work), cm.ptr(iwork, f"{ci} *"),
+        )
+        if written != count:
+            raise RuntimeError(f"{p}_drive failed at step {k0} (returned {written})")
+        acc.add(taus[: count * every])
+        done += count
+    run = acc.run(rec.T.copy(), x, float(box_max[0]))
+    return replace(run, tau_mean=mean.T.copy(), tau_min=lo.T.copy(), tau_max=hi.T.copy())
