@@ -178,11 +178,11 @@ def ros2_step(sl: StiffLoop, step: float) -> ca.Function:
 
 def interval_fn(sl: StiffLoop, step: float, every: int) -> ca.Function:
     """One output interval of `every` ROS2 steps: (x, box_max, t_row (1 x every), noise_cols
-    (2n x every), p) -> (x_end, box_max_end, record, tau_mean, tau_min, tau_max, taus).
+    (2n x every), p) -> (x_end, box_max_end, record, taus).
     record = [q; qd; qM; qdM; vartheta; tau; ghat] at the interval's start (the layout of
-    `simulate`'s records); tau_* over the tau of eq. 15 at the start of each step of the
-    interval (taus, n x every); box_max the running max of the box violation after every
-    step."""
+    `simulate`'s records); taus the tau of eq. 15 at the start of each step of the interval
+    (n x every), reduced to tau's statistics by `run_plan.TauAccumulator`, as for every
+    backend; box_max the running max of the box violation after every step."""
     cl = sl.cl
     n = cl.config.n
     one = ros2_step(sl, step)
@@ -201,13 +201,10 @@ def interval_fn(sl: StiffLoop, step: float, every: int) -> ca.Function:
     nz_cols = ca.MX.sym("noise_cols", 2 * n, every)
     xs, bs, taus, ghats = inner(x, bmax, t_row, nz_cols, p)
     record = ca.vertcat(x[: 4 * n], x[cl.vartheta], taus[:, 0], ghats[:, 0])
-    tau_min = ca.vertcat(*[ca.mmin(taus[i, :]) for i in range(n)])
-    tau_max = ca.vertcat(*[ca.mmax(taus[i, :]) for i in range(n)])
     return ca.Function(
         "ros2_interval", [x, bmax, t_row, nz_cols, p],
-        [xs[:, -1], bs[:, -1], record, ca.sum2(taus) / every, tau_min, tau_max, taus],
-        ["x", "box_max", "t", "noise", "p"],
-        ["x_end", "box_max_end", "record", "tau_mean", "tau_min", "tau_max", "taus"],
+        [xs[:, -1], bs[:, -1], record, taus],
+        ["x", "box_max", "t", "noise", "p"], ["x_end", "box_max_end", "record", "taus"],
     )
 
 
@@ -229,8 +226,8 @@ def _run(call_chunk, call_one, cl: ClosedLoop, plan: Plan, per_chunk: int,
     x = np.asarray(plan.x0, dtype=float)
     bmax = float(cl.box_violation(x))
     n = cl.config.n
-    rows = (7 * n, n, n, n, n)  # record, tau_mean, tau_min, tau_max, taus
-    outs: list[list[np.ndarray]] = [[] for _ in range(5)]
+    rows = (7 * n, n)  # record, taus
+    outs: list[list[np.ndarray]] = [[], []]
     done = 0
     while done < intervals:
         count = per_chunk if intervals - done >= per_chunk else 1
@@ -241,12 +238,12 @@ def _run(call_chunk, call_one, cl: ClosedLoop, plan: Plan, per_chunk: int,
         # the chunk returns the state after each interval: keep the last
         x = np.asarray(res[0]).ravel(order="F")[-cl.n_x :]
         bmax = float(np.asarray(res[1]).ravel(order="F")[-1])
-        for j in range(5):  # column-major, as CasADi stores a dense matrix
+        for j in range(2):  # column-major, as CasADi stores a dense matrix
             flat = np.asarray(res[2 + j]).ravel(order="F")
             outs[j].append(flat.reshape(rows[j], -1, order="F"))
         done += count
     acc = TauAccumulator(n, every, every_step)
-    acc.add(np.hstack(outs[4]).T)
+    acc.add(np.hstack(outs[1]).T)
     return acc.run(np.hstack(outs[0]), x, bmax)
 
 

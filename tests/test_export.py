@@ -643,3 +643,14 @@ def test_uninitialised_state_is_refused(packages, precision):
     ctl = HostController(packages[f"rmfc_paper_{precision}"], PREFIX)  # zeroed, no init
     status, tau = ctl.step(0.0, np.zeros(2), np.zeros(2))
     assert status == int(ctl.lib.RMFC_PAPER_ERR_ARGUMENT) and np.all(tau == 0.0)
+
+
+@pytest.mark.parametrize("theta0", ["random", "nominal"])
+def test_a_given_theta0_gives_the_package_it_would_fit(theta0):
+    """export_package(..., theta0) with the caller's own make_theta0 (what the sampled loop
+    passes, to solve the nominal fit once) writes the same bytes as without it."""
+    arm = derive.paper_arm(nominal=True)
+    options = ExportOptions(prefix="same", rule_base="per-joint", theta0=theta0)
+    given = export.make_theta0(arm, export.config_for(arm, options), options)
+    assert export.export_package(arm, "a.toml", options, given) == export.export_package(
+        arm, "a.toml", options)

@@ -20,10 +20,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 import derive
-from rmfc_codegen import fuzzy, initialise
+from rmfc_codegen import fuzzy, initialise, laws
 from rmfc_codegen.build import lyapunov_matrices
 from rmfc_codegen.config import (
     Adaptation,
@@ -147,9 +148,8 @@ def path_facts(dynamics: Any, path: ReferencePath, dist: Disturbance | None = No
         Hinv = np.linalg.inv(H)  # n <= 6: the whole inverse is needed (its diagonal is g)
         tau = H @ qdd + bias
         delta = np.zeros(len(q))
-        if dist is not None and dist.enabled:
-            delta = np.asarray(dist.velocity_gain) @ np.sin(qd) + np.asarray(
-                dist.time_amplitude) * math.sin(dist.time_frequency * t)
+        if dist is not None and dist.enabled:  # eq. 32, the production expression
+            delta = np.asarray(laws.disturbance(ca.DM(qd), t, dist, len(q)), float).ravel()
         off = Hinv - np.diag(np.diag(Hinv))
         gs.append(np.diag(Hinv))
         fs.append(-Hinv @ bias)

@@ -335,7 +335,8 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
         options = export.validate_options(export.ExportOptions(
             prefix=EXPORTED_PREFIX, precision=loop.precision, sample_time=ts,
             rule_base=config.rule_base, seed=e.seed, theta0=e.theta0))
-        files = export.export_package(e.model, f"{e.model.name}.toml", options)
+        # the runner's theta0 is the package's (same source, seed and design model): reuse it
+        files = export.export_package(e.model, f"{e.model.name}.toml", options, theta0)
         host = export.HostController(files, options.prefix)
         host.init()
         result = run(plant_fn, clamped_step_fn(host.as_step_fn(), effort), x0, periods, ts,

@@ -121,12 +121,15 @@ def export_command(arm_name: str, options: ExportOptions) -> str:
     )
 
 
-def package_data(arm: object, arm_name: str, options: ExportOptions) -> PackageData:
-    """Build the controller, its sampled step and the reduced CasADi kernel."""
+def package_data(arm: object, arm_name: str, options: ExportOptions,
+                 theta0: np.ndarray | None = None) -> PackageData:
+    """Build the controller, its sampled step and the reduced CasADi kernel. `theta0`: the
+    caller's own `make_theta0(arm, config_for(arm, options), options)`, when it already
+    has it (the sampled loop does), so that the nominal fit is not solved twice."""
     validate_options(options)
     config = config_for(arm, options)
     controller = build_controller(config)
-    theta0 = make_theta0(arm, config, options)
+    theta0 = make_theta0(arm, config, options) if theta0 is None else theta0
     mu_floor = MU_FLOOR[options.precision]
     embedded = embedded_step(controller, float(options.sample_time), mu_floor)
     step = embedded.function
@@ -189,9 +192,11 @@ class ExportReport:
     warnings: tuple[str, ...]
 
 
-def export_package(arm: object, arm_name: str, options: ExportOptions) -> dict[str, str]:
-    """The exported package of `arm` as file name -> text (deterministic bytes)."""
-    return render_package(package_data(arm, arm_name, options))
+def export_package(arm: object, arm_name: str, options: ExportOptions,
+                   theta0: np.ndarray | None = None) -> dict[str, str]:
+    """The exported package of `arm` as file name -> text (deterministic bytes); `theta0` as
+    in `package_data`."""
+    return render_package(package_data(arm, arm_name, options, theta0))
 
 
 def write_package(files: dict[str, str], out: Path) -> list[Path]:
