@@ -44,7 +44,8 @@ import sympy as sp  # noqa: E402
 import derive  # noqa: E402
 from derive import Arm, PlanarLink  # noqa: E402
 from derive.derivation import derive as derive_christoffel  # noqa: E402
-from derive.model import ldl_solve, model_from_derivation, to_casadi  # noqa: E402
+from derive.dynamics import casadi_functions  # noqa: E402
+from derive.model import model_from_derivation  # noqa: E402
 from derive.pinocchio_model import robots_dir  # noqa: E402
 from derive.recursive import derive_recursive  # noqa: E402
 from derive.urdf import read_urdf  # noqa: E402
@@ -142,13 +143,14 @@ def arithmetic_ops(f: ca.Function) -> int:
 
 
 def form_functions(model: dict, prefix: str) -> dict[str, ca.Function]:
-    """H, Cqd, g, forward of a model as SX Functions (forward by the LDL^T solve)."""
+    """H, Cqd, g, forward of a model as the production builds them (`derive.dynamics.
+    casadi_functions`: CasADi's cse on the outputs, forward by the LDL^T solve), each as an
+    SX Function of (q, qd, tau) named <prefix>_<name> (the same instructions)."""
     n = model["n"]
     q, qd, tau = ca.SX.sym("q", n), ca.SX.sym("qd", n), ca.SX.sym("tau", n)
-    ex = to_casadi(model, q, qd)
-    out = {"H": ex["H"], "Cqd": ex["Cqd"], "g": ex["g"],
-           "forward": ldl_solve(ex["H"], tau - ex["Cqd"] - ex["g"])}
-    return {k: ca.Function(f"{prefix}_{k}", [q, qd, tau], [v]) for k, v in out.items()}
+    inputs = [q, qd, tau]
+    return {k: ca.Function(f"{prefix}_{k}", inputs, [f(*inputs[: f.n_in()])])
+            for k, f in casadi_functions(model).items()}
 
 
 HARNESS = r"""

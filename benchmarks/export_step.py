@@ -3,7 +3,7 @@
     python3 benchmarks/export_step.py [--steps 20000] [--repeats 5] [--rule-base grid]
 
 Per-step CPU time of `NAME_step` of the exported package, double and float, on this
-machine, beside the same step (`export.sampled_step`) in CasADi's virtual machine, as a
+machine, beside the same step (`discrete.discrete_step`, implicit) in CasADi's virtual machine, as a
 ratio. Each is the best of `--repeats` runs over `--steps` steps:
 - C native: a small C loop around NAME_step, built with gcc -O2 (the package Makefile's
   default) and with -O3 -march=native, timed with clock_gettime(CLOCK_PROCESS_CPUTIME_ID);
@@ -50,7 +50,7 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 import derive  # noqa: E402
-from rmfc_codegen import export  # noqa: E402
+from rmfc_codegen import discrete, export  # noqa: E402
 from rmfc_codegen.build import build_controller  # noqa: E402
 from rmfc_codegen.export import HostController  # noqa: E402
 from rmfc_codegen.export.resources import M4_FLAGS  # noqa: E402
@@ -143,7 +143,7 @@ int main(void)
     PREFIX_real qd[2] = {(PREFIX_real)0.1, (PREFIX_real)0.2}, tau[2];
     PREFIX_init(&s, 0);
     for (k = 0; k < STEPS; ++k) {
-        PREFIX_step(&s, q, qd, (PREFIX_real)(k * 1e-3), tau);
+        PREFIX_step(&s, q, qd, tau); /* the k-th sample: t = k Ts in the state */
         sink = tau[0];
     }
     return 0;
@@ -199,9 +199,12 @@ def cffi_us(files: dict[str, str], steps: int, repeats: int) -> float:
     return best
 
 
-def casadi_vm_us(controller: object, theta0: np.ndarray, steps: int, repeats: int) -> float:
-    """Best per-step time (us) of the same step in CasADi's VM, folded with mapaccum."""
-    step = export.sampled_step(controller, export.DEFAULT_SAMPLE_TIME)
+def casadi_vm_us(controller: object, theta0: np.ndarray, steps: int, repeats: int,
+                 coupling: float) -> float:
+    """Best per-step time (us) of the same step in CasADi's VM (the package's default, the
+    implicit step with the package's rho), folded with mapaccum."""
+    step = discrete.discrete_step(controller, export.DEFAULT_SAMPLE_TIME, "implicit",
+                                  coupling=coupling)
     z, xbar, t = ca.MX.sym("z", step.size1_in(0)), ca.MX.sym("xbar", 4), ca.MX.sym("t")
     z_next, tau = step(z, xbar, t, ca.DM(theta0))
     fold = ca.Function("f", [z, xbar, t], [z_next, tau]).mapaccum("fold", steps, 1)
@@ -210,7 +213,7 @@ def casadi_vm_us(controller: object, theta0: np.ndarray, steps: int, repeats: in
         [-1.3 + 0.2 * np.sin(0.001 * k + i) for i in range(2)]
         + [0.2 * np.cos(0.001 * k + i) for i in range(2)]
     )
-    z0 = export.initial_z(controller, theta0)
+    z0 = export.initial_z(controller, theta0, "implicit")
     best = float("inf")
     for _ in range(repeats):
         start = time.process_time()
@@ -231,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     config = export.config_for(arm, options)
     controller = build_controller(config)
     theta0 = random_theta0(config, options.seed)
-    vm = casadi_vm_us(controller, theta0, min(args.steps, 5000), args.repeats)
+    coupling = export.step_coupling(arm, controller, options)
+    vm = casadi_vm_us(controller, theta0, min(args.steps, 5000), args.repeats, coupling)
     print(
         f"n = 2, rule base {args.rule_base} ({controller.rules} rules/joint), "
         f"{args.steps} steps, best of {args.repeats}, CPU time per step"
@@ -241,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         " | VM / C -O2 |"
     )
     print("|---|---|---|---|---|---|")
-    step = export.sampled_step(controller, export.DEFAULT_SAMPLE_TIME)
+    step = discrete.discrete_step(controller, export.DEFAULT_SAMPLE_TIME, "implicit",
+                                  coupling=coupling)
     sizes, speed, stated = [], [], []
     ftz = ("-O2", "-DFLUSH_TO_ZERO")
     for precision in export.PRECISIONS:

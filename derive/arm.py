@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +45,7 @@ from .arm_schema import (  # noqa: F401  (re-exported: the format's constants)
     MIN_AXIS_NORM,
     check_mapping,
 )
+from .dh import matrix_rpy, rpy_matrix
 
 
 class ArmError(ValueError):
@@ -274,10 +275,105 @@ def check_file(path: str | Path) -> list[str]:
     return check_mapping(data, str(path))
 
 
-def load_arm(path: str | Path) -> Arm:
-    """Read and validate an arm TOML file; raises ArmError naming file, link and field."""
+def read_arm_file(path: str | Path) -> tuple[Arm, dict]:
+    """(the arm of a TOML file, its [chain] selection table or {}): validated; the selection
+    is applied by `derive.urdf.load_any`."""
     path = Path(path)
-    return arm_from_mapping(_read_toml(path), str(path))
+    data = _read_toml(path)
+    arm = arm_from_mapping(data, str(path))
+    return arm, dict(data.get("chain", {}))
+
+
+def load_arm(path: str | Path) -> Arm:
+    """Read and validate an arm TOML file; raises ArmError naming file, link and field. A
+    file with a [chain] selection is refused here (it names a sub-chain this loader cannot
+    cut): `derive.load_any` applies it."""
+    arm, chain = read_arm_file(path)
+    if chain:
+        raise ArmError([f"{path}: has a [chain] selection (base, tip, lock): load it with "
+                        "derive.load_any, which cuts the sub-chain"])
+    return arm
+
+
+# --- arms derived from arms: joint zeros moved, a point mass added --------------------------
+
+
+def _rotation(axis: tuple[float, ...], angle: float) -> np.ndarray:
+    """Rot(axis, angle) by Rodrigues' formula (axis a unit vector)."""
+    k = np.asarray(axis, float)
+    skew = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * skew + (1.0 - np.cos(angle)) * skew @ skew
+
+
+def shift_joint_zeros(arm: Arm, zeros: tuple[float, ...] | list[float]) -> Arm:
+    """The same arm with joint i measured from ``zeros[i]``: q'_i = q_i - zeros[i], so the
+    dynamics at q' equal the original's at q' + zeros, and each ``range`` moves by -zeros[i].
+
+    Exact in every kind that has a joint offset: a URDF-form link's motion about a fixed
+    axis composes, M(q' + c) = M(c) M(q'), so M(c) moves into the origin (``rpy`` of
+    Rot_rpy(rpy) Rot(axis, c), or ``xyz`` + Rot_rpy(rpy) axis c for a prismatic joint); a DH
+    link takes c into ``theta`` (revolute) or ``d`` (prismatic). A planar chain has no joint
+    offset field: a non-zero zero there is refused. Used to centre the reference model of a
+    joint whose range does not contain 0 (`rmfc_codegen.design.reference.reference_centres`)."""
+    if len(zeros) != arm.n:
+        raise ArmError([f"zeros: {len(zeros)} values for an arm of {arm.n} joints"])
+    links = []
+    for i, (link, c) in enumerate(zip(arm.links, zeros, strict=True)):
+        c = float(c)
+        if c == 0.0:
+            links.append(link)
+            continue
+        if isinstance(link, PlanarLink):
+            raise ArmError([f"link {i + 1}: a planar chain has no joint offset; its zero "
+                            "cannot move (use kind = \"dh\" or \"frames\")"])
+        changes: dict[str, Any] = {}
+        if link.range is not None:
+            changes["range"] = (link.range[0] - c, link.range[1] - c)
+        if isinstance(link, DHLink):
+            key = "theta" if link.joint == "revolute" else "d"
+            changes[key] = getattr(link, key) + c
+        elif link.joint == "revolute":
+            changes["rpy"] = matrix_rpy(rpy_matrix(link.rpy) @ _rotation(link.axis, c))
+        else:
+            step = rpy_matrix(link.rpy) @ np.asarray(link.axis, float) * c
+            changes["xyz"] = tuple(float(a + b) for a, b in zip(link.xyz, step, strict=True))
+        links.append(replace(link, **changes))
+    return Arm(kind=arm.kind, links=tuple(links), gravity=arm.gravity, name=arm.name)
+
+
+def with_point_mass(arm: Arm, mass: float, point: tuple[float, ...] | list[float]) -> Arm:
+    """The arm with a point mass ``mass`` (kg) rigidly fixed to its last link at ``point``
+    (in that link's frame: 3 numbers, or 2 for a planar link, from its joint along and
+    across it), e.g. a payload at the tool flange. Mass, centre of mass and inertia about
+    the new centre of mass by the parallel-axis theorem: I' = I + m |r|^2 E - m r r^T
+    summed over the link (r from its old com) and the point (r from the point)."""
+    if not (isinstance(mass, int | float) and np.isfinite(mass) and mass >= 0):
+        raise ArmError([f"payload mass must be a finite number >= 0 kg, got {mass!r}"])
+    last = arm.links[-1]
+    size = 2 if isinstance(last, PlanarLink) else 3
+    p = np.asarray(point, float)
+    if p.shape != (size,) or not np.all(np.isfinite(p)):
+        raise ArmError([f"payload point must be {size} finite numbers, got {point!r}"])
+    if mass == 0:
+        return arm
+    com = np.asarray(last.com, float)
+    total = last.mass + mass
+    new = (last.mass * com + mass * p) / total
+    if isinstance(last, PlanarLink):
+        inertia = (last.inertia + last.mass * float((com - new) @ (com - new))
+                   + mass * float((p - new) @ (p - new)))
+        changed = replace(last, mass=total, com=tuple(float(v) for v in new), inertia=inertia)
+    else:
+        def shift(r: np.ndarray) -> np.ndarray:  # a unit mass at r about the origin
+            return float(r @ r) * np.eye(3) - np.outer(r, r)
+
+        inertia = np.asarray(last.inertia, float) + last.mass * shift(com - new) + mass * shift(
+            p - new)
+        inertia = 0.5 * (inertia + inertia.T)
+        changed = replace(last, mass=total, com=tuple(float(v) for v in new),
+                          inertia=tuple(tuple(float(v) for v in row) for row in inertia))
+    return Arm(kind=arm.kind, links=(*arm.links[:-1], changed), gravity=arm.gravity,
+               name=arm.name)
 
 
 ARMS_DIR = Path(__file__).resolve().parent / "arms"

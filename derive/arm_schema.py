@@ -24,7 +24,9 @@ INERTIA_RTOL = 1e-9
 
 # Schema. A field spec is (type tag, required).
 _TOP = {"kind": ("kind", True), "name": ("name", False), "gravity": ("gravity", True),
-        "links": ("links", True)}
+        "links": ("links", True), "chain": ("chain", False)}
+# The optional [chain] table: the selection of a sub-chain (`derive.urdf.select_arm`).
+CHAIN_FIELDS = ("base", "tip", "lock")
 _LIMITS = {"range": ("range", False), "effort": ("positive", False),
            "velocity": ("positive", False)}
 LIMIT_FIELDS = tuple(_LIMITS)
@@ -106,11 +108,32 @@ def _check_value(tag: str, value: Any) -> str | None:
         return None
     if tag == "links":
         return None  # checked by check_mapping, which needs the kind first
+    if tag == "chain":
+        return _check_chain(value)
     if tag == "kind":
         if value not in KINDS:
             return f"unknown arm kind {value!r}, expected one of {', '.join(KINDS)}"
         return None
     raise AssertionError(tag)  # pragma: no cover - schema tags are fixed above
+
+
+def _check_chain(value: Any) -> str | None:
+    """The [chain] table: base and tip link names, lock = {joint name = value}."""
+    if not isinstance(value, Mapping):
+        return f"must be a table ([chain]), got {value!r}"
+    for key in value:
+        if key not in CHAIN_FIELDS:
+            return f'unknown field "{key}" (allowed: {", ".join(CHAIN_FIELDS)})'
+    for key in ("base", "tip"):
+        if key in value and not isinstance(value[key], str):
+            return f'"{key}" must be a link name (a string), got {value[key]!r}'
+    lock = value.get("lock", {})
+    if not isinstance(lock, Mapping):
+        return f'"lock" must be a table {{joint name = value}}, got {lock!r}'
+    for joint, v in lock.items():
+        if not _is_number(v) or not math.isfinite(v):
+            return f'"lock" joint "{joint}" must be a finite number (rad or m), got {v!r}'
+    return None
 
 
 def _check_inertia3(matrix: list) -> str | None:

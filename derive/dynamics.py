@@ -120,11 +120,15 @@ class Dynamics:
         return to_latex(self.model, self.arm.name or "arm")
 
 
-def _functions(model: dict) -> dict[str, ca.Function]:
+def casadi_functions(model: dict) -> dict[str, ca.Function]:
+    """H, Cqd, g and forward (LDL^T solve of H) of a derived model as SX Functions."""
     n = model["n"]
     q, qd, tau = ca.SX.sym("q", n), ca.SX.sym("qd", n), ca.SX.sym("tau", n)
-    ex = to_casadi(model, q, qd)
-    qdd = ldl_solve(ex["H"], tau - ex["Cqd"] - ex["g"])
+    # CasADi's cse shares the subexpressions the SymPy program computes twice after the
+    # translation (trig products of neighbouring joints, mostly): the same values bit for
+    # bit, fewer operations (URDF UR5: H 306 -> 289, forward 911 -> 895)
+    ex = {k: ca.cse(v) for k, v in to_casadi(model, q, qd).items() if k in ("H", "Cqd", "g")}
+    qdd = ca.cse(ldl_solve(ex["H"], tau - ex["Cqd"] - ex["g"]))
     return {
         "H": ca.Function("H", [q], [ex["H"]], ["q"], ["H"]),
         "Cqd": ca.Function("Cqd", [q, qd], [ex["Cqd"]], ["q", "qd"], ["Cqd"]),
@@ -173,7 +177,7 @@ def derive_dynamics(arm: Arm, *, cache: bool = True,
     model, derive_seconds, hit, path = _cached_model(arm, derive_recursive, "dynamics",
                                                      cache, directory)
     start = time.perf_counter()
-    functions = _functions(model)
+    functions = casadi_functions(model)
     source = to_python_source(model, arm.name or "arm")
     namespace = compile_python(source)
     translate_seconds = time.perf_counter() - start

@@ -19,6 +19,7 @@ reach the arm's links (``range``, ``effort``, ``velocity``).
 
 from __future__ import annotations
 
+import io
 import math
 import re
 from collections.abc import Mapping, Sequence
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .arm import Arm, ArmError, DHLink, FrameLink, PlanarLink, arm_from_mapping, load_arm
+from .arm import Arm, ArmError, DHLink, FrameLink, PlanarLink, arm_from_mapping, read_arm_file
 from .dh import SNAP, clean, dh_frames, matrix_rpy, perpendicular
 from .dh import DHFrames as DHFrames  # re-exported
 from .dh import rpy_matrix as rpy_matrix  # re-exported (URDF's rotation convention)
@@ -108,10 +109,10 @@ def _chain_joint(j: object, origin: np.ndarray, root_pose: np.ndarray) -> ChainJ
 
 
 def chain_of(robot: Robot, source: str, *, tip: str | None = None, base: str | None = None,
-             lock: Mapping[str, float | None] | None = None) -> UrdfChain:
+             lock: Mapping[str, float | None] | None = None, what: str = "URDF") -> UrdfChain:
     """The selected serial chain of a parsed URDF robot (`derive.urdf_chain`), every other
     link merged into its bodies; ArmError for what is not a serial chain."""
-    root, chain, values = select(robot, source, tip, base, dict(lock or {}))
+    root, chain, values, tip = select(robot, source, tip, base, dict(lock or {}), what)
     on_chain = {j.name: i for i, j in enumerate(chain, start=1)}
     link_by_name = {link.name: link for link in robot.links}
     children: dict[str, list] = {link.name: [] for link in robot.links}
@@ -124,8 +125,11 @@ def chain_of(robot: Robot, source: str, *, tip: str | None = None, base: str | N
     # Walk the tree from the root with each link's pose in its body's frame: a chain joint
     # starts its body (the joint's child frame), any other joint keeps the current body.
     stack: list[tuple[str, np.ndarray, int]] = [(root, np.eye(4), 0)]
+    tip_pose = None
     while stack:
         link, pose, body = stack.pop()
+        if link == tip:
+            tip_pose = pose.copy()
         members[body].append(link)
         parts[body].append(_inertial(link_by_name[link], pose))
         for j in children[link]:
@@ -148,7 +152,7 @@ def chain_of(robot: Robot, source: str, *, tip: str | None = None, base: str | N
                            frame_com=tuple(float(v) for v in com),
                            frame_inertia=tuple(tuple(float(v) for v in row) for row in inertia)))
     return UrdfChain(str(robot.name), tuple(joints), tuple(bodies),
-                     tuple(sorted(values.items())))
+                     tuple(sorted(values.items())), tip=tip, tip_pose=tip_pose)
 
 
 def _names(chain: UrdfChain) -> tuple[list[str], list[str]]:
@@ -246,17 +250,48 @@ def load_urdf(path: str | Path, gravity: Sequence[float] = DEFAULT_GRAVITY, *,
     return read_urdf(path, gravity, tip=tip, base=base, lock=lock, kind=kind).arm
 
 
+def select_arm(arm: Arm, source: str = "<arm>", *, tip: str | None = None,
+               base: str | None = None, lock: Mapping[str, float | None] | None = None
+               ) -> Arm:
+    """The sub-chain of an arm written by hand (any kind), selected as in a URDF by link
+    names (``tip``, ``base``; the arm's base link is "base") and joint names (``lock``:
+    joint -> value, None for 0 or the middle of its range): the arm goes through its URDF
+    (`arm_to_urdf`) and `chain_of`, so a locked joint's link is merged into the link before
+    it (mass, com, parallel-axis theorem) exactly as for a URDF file, and the result is a
+    ``kind = "frames"`` arm with the same gravity. Unnamed links and joints are ``link<i>``
+    and ``joint<i>``. Errors name the link or joint that is missing (`derive.urdf_chain`)."""
+    robot = read_robot(io.StringIO(arm_to_urdf(arm)))
+    chain = chain_of(robot, source, tip=tip, base=base, lock=lock, what="arm")
+    # arm_to_urdf turned the base so that gravity points along -z: give it back its size
+    size = float(np.linalg.norm(arm.gravity if arm.kind != "planar"
+                                else (*arm.gravity[:2], 0.0)))
+    mapping = chain_to_mapping(chain, (0.0, 0.0, -size), "frames")
+    given = {link.joint_name or f"joint{i + 1}": link for i, link in enumerate(arm.links)}
+    for link in mapping["links"]:  # arm_to_urdf writes UNLIMITED where the arm gave no limit
+        original = given.get(link["joint_name"])
+        for key in ("effort", "velocity"):
+            if original is not None and getattr(original, key) is None:
+                link.pop(key, None)
+    if arm.name is not None:
+        mapping["name"] = arm.name
+    return arm_from_mapping(mapping, source)
+
+
 def load_any(path: str | Path, *, tip: str | None = None, base: str | None = None,
              lock: Mapping[str, float | None] | None = None) -> Arm:
     """An arm file by its suffix: ``.urdf`` through `load_urdf` (with the chain selection),
-    anything else as TOML (whose chain is written out, so a selection is refused)."""
+    anything else as TOML, with the selection of its [chain] table and of the arguments
+    (which take precedence; the locks are merged) applied by `select_arm`."""
     path = Path(path)
     if path.suffix.lower() == ".urdf":
         return load_urdf(path, tip=tip, base=base, lock=lock)
-    if tip is not None or base is not None or lock:
-        raise ArmError([f"{path}: tip, base and lock select a chain of a URDF file; an arm "
-                        "TOML file is one chain already"])
-    return load_arm(path)
+    arm, chain = read_arm_file(path)
+    tip = chain.get("tip") if tip is None else tip
+    base = chain.get("base") if base is None else base
+    locks = {**chain.get("lock", {}), **dict(lock or {})}
+    if tip is None and base is None and not locks:
+        return arm
+    return select_arm(arm, str(path), tip=tip, base=base, lock=locks)
 
 
 # --- export: a derive Arm as URDF -------------------------------------------------------------

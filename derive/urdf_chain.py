@@ -75,6 +75,8 @@ class UrdfChain:
     joints: tuple[ChainJoint, ...]
     bodies: tuple[Body, ...]
     locked: tuple[tuple[str, float], ...] = ()
+    tip: str | None = None  # the selection's tip link (the flange, for a payload there)
+    tip_pose: np.ndarray | None = None  # 4x4 pose of the tip link in the last body's frame
 
 
 # --- checks and topology ------------------------------------------------------------------
@@ -217,8 +219,10 @@ def _default_tip(root: str, children: dict[str, list[Joint]], free: set[str],
 
 
 def select(robot: Robot, src: str, tip: str | None, base: str | None,
-           lock: Mapping[str, float | None]) -> tuple[str, list[Joint], dict[str, float]]:
-    """(root, the chain's joints in order, every other moving joint -> its fixed value)."""
+           lock: Mapping[str, float | None], what: str = "URDF"
+           ) -> tuple[str, list[Joint], dict[str, float], str]:
+    """(root, the chain's joints in order, every other moving joint -> its fixed value, the
+    tip link); ``what`` names the description in messages ("URDF", "arm")."""
     problems = check_joints(robot, src)
     if problems:
         raise ArmError(problems)
@@ -226,10 +230,10 @@ def select(robot: Robot, src: str, tip: str | None, base: str | None,
     joints = {j.name: j for j in robot.joints}
     for role, link in (("tip", tip), ("base", base)):
         if link is not None and link not in children:
-            raise ArmError([f'{src}: {role} link "{link}" is not a link of the URDF'])
+            raise ArmError([f'{src}: {role} link "{link}" is not a link of the {what}'])
     unknown = [name for name in lock if name not in joints]
     if unknown:
-        raise ArmError([f'{src}: locked joint "{name}" is not a joint of the URDF'
+        raise ArmError([f'{src}: locked joint "{name}" is not a joint of the {what}'
                         for name in unknown])
     fixed_lock = [name for name in lock if joints[name].type not in MOVING]
     if fixed_lock:
@@ -256,4 +260,4 @@ def select(robot: Robot, src: str, tip: str | None, base: str | None,
         if j.type in MOVING and j.name not in on_chain:
             given = lock.get(j.name)
             values[j.name] = lock_default(j) if given is None else float(given)
-    return root, chain, values
+    return root, chain, values, tip

@@ -19,6 +19,11 @@ from rmfc_codegen.errors import ConfigError
 
 RULE_BASES = ("grid", "per-joint")
 
+# Leakage of vartheta toward vartheta0 that acts inside the dead zone too (1/s for
+# r_vartheta = 1; `laws.vartheta_rate_raw`). Not in the paper: 0 keeps the paper's law.
+# docs/discrete-rmfc.md "Long runs" measures what it buys over 1 000 s of noise.
+VARTHETA_LEAK = 0.0
+
 
 @dataclass(frozen=True)
 class Labels:
@@ -126,6 +131,9 @@ class Adaptation:
     - vartheta_max = 4 vartheta0 = (32, 80): room to adapt (paper runs end at <= (14, 24)).
     - r_vartheta = (1, 1): vartheta moves at phi varphi s ~ a few per second outside the dead
       zone: it settles within the first 2-10 s of the run.
+    - vartheta_leak = 0 (`VARTHETA_LEAK`, not the paper's): a leakage - vartheta_leak
+      (vartheta_i - vartheta0_i) / r_vartheta_i of eq. 26 that also acts inside the dead
+      zone, against vartheta's ratchet under measurement noise over long runs.
     """
 
     q_weight: tuple[float, ...] = (10.0, 10.0)
@@ -142,6 +150,7 @@ class Adaptation:
     omega_max: tuple[float, ...] = (0.06, 0.25)
     vartheta0: tuple[float, ...] = (8.0, 20.0)
     vartheta_max: tuple[float, ...] = (32.0, 80.0)
+    vartheta_leak: float = VARTHETA_LEAK
 
 
 @dataclass(frozen=True)
@@ -230,12 +239,12 @@ def validate_config(config: RMFCConfig) -> RMFCConfig:
     for name in ("q_weight", "r_beta", "r_omega", "r_vartheta", "d0", "beta_max",
                  "omega_min", "omega_max", "vartheta0", "vartheta_max"):
         _length(f"adaptation.{name}", getattr(ad, name), n)
-    for name in ("sigma1", "sigma2", "eps", "eps_theta"):
+    for name in ("sigma1", "sigma2", "eps", "eps_theta", "vartheta_leak"):
         _finite(f"adaptation.{name}", getattr(ad, name))
     for name in ("q_weight", "r_beta", "r_omega", "r_vartheta", "beta_max", "vartheta_max"):
         _each(f"adaptation.{name}", getattr(ad, name), lambda v: v > 0, "> 0")
     _each("adaptation.d0", ad.d0, lambda v: v >= 0, ">= 0")
-    for name in ("sigma1", "sigma2"):
+    for name in ("sigma1", "sigma2", "vartheta_leak"):
         if getattr(ad, name) < 0:
             raise ConfigError(f"adaptation.{name} = {getattr(ad, name)!r}: must be >= 0")
     if ad.eps <= 0:

@@ -204,7 +204,7 @@ def adaptation_law(
         )
         raw_vartheta = vartheta_rate_raw(
             gate, terms.phi[i], terms.varphi[i], s_i, vartheta[i], ad.vartheta0[i], ad.sigma2,
-            ad.r_vartheta[i],
+            ad.r_vartheta[i], ad.vartheta_leak,
         )
         vartheta_dot.append(
             projection(

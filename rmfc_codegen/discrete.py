@@ -1,10 +1,12 @@
 """The RMFC as a discrete-time controller: one step over a sample period Ts (issue 11).
 
 `discrete_step(controller, Ts, discretisation)` -> step(z, xbar, t, theta0) -> (z_next, tau),
-the signature of `export.sampled_step`, z = [qM; qdM; theta; vartheta]:
+z = [qM; qdM; theta; vartheta] (implicit: and [delta; s^]); the exported C computes the
+same bits (`export.embedded_step`, tests/test_export_implicit.py):
 
-- "explicit": today's step, bit for bit `export.sampled_step` (tested): tau of eq. 15 from
-  the start-of-period state with varphi_i = tanh(s_i phi_i / eps) of the measured s_i, the
+- "explicit": the paper's law held per period (`export.sampled_step` is this form; the
+  controller's Functions and `controller_terms` give the same bits, tested): tau of eq. 15
+  from the start-of-period state with varphi_i = tanh(s_i phi_i / eps) of the measured s_i, the
   reference model (eq. 3) by one RK4 step, theta and vartheta by forward Euler of eqs.
   24-28, then clamped into the box widened by eps_theta (`step_box`).
 - "implicit": the robust term by backward Euler (Acary and Brogliato 2010; derivation in
@@ -271,17 +273,39 @@ def discrete_step(controller: object, sample_time: float,
 
 def _implicit_varphi(controller: object, ts: float, terms: object, xbar: ca.MX, z: ca.MX,
                      coupling: float, gain: float) -> tuple[ca.MX, list[ca.MX]]:
-    """(varphi_i = tanh(s_{k+1} phi_i / eps), [delta_k; s^_{k+1}]) of the implicit step:
-    s~ = `sliding_prediction` + delta_k (`disturbance_update` from z's delta, s^), the root
-    of `implicit_sliding` with coupling x `robust_gain`."""
+    """`implicit_varphi` with the slices of z = [qM; qdM; theta; vartheta; delta; s^]."""
     n, n_th = controller.n, controller.n * controller.n_theta
     qm, qdm = z[:n], z[n: 2 * n]
     vartheta = z[2 * n + n_th: 3 * n + n_th]
     delta_prev, s_hat = z[3 * n + n_th: 4 * n + n_th], z[4 * n + n_th:]
-    delta = disturbance_update(delta_prev, terms.s, s_hat, gain)
+    return implicit_varphi(controller, ts, terms.s, terms.phi, xbar[:n] - qm, xbar[n:] - qdm,
+                           vartheta, delta_prev, s_hat, coupling, gain)
+
+
+def implicit_varphi(controller: object, ts: float, s: ca.MX, phi: ca.MX, e_pos: ca.MX,
+                    e_vel: ca.MX, vartheta: ca.MX, delta_prev: ca.MX, s_hat: ca.MX,
+                    coupling: float, gain: float) -> tuple[ca.MX, list[ca.MX]]:
+    """(varphi_i = tanh(s_{k+1} phi_i / eps), [delta_k; s^_{k+1}]) of the implicit step
+    (docs/discrete-rmfc.md, eq. 15's robust term by backward Euler): s~ =
+    `sliding_prediction` of e = (e_pos, e_vel) + delta_k (`disturbance_update` from
+    delta_prev, s and the last prediction s_hat), the root of `implicit_sliding` with
+    coupling x `robust_gain`. The one formulation of the CasADi step (`discrete_step`) and
+    of the exported C (`export.embedded_step`), so both perform the same operations."""
+    delta = disturbance_update(delta_prev, s, s_hat, gain)
     rows = prediction_rows(controller, ts)
-    s_pred = sliding_prediction(xbar[:n] - qm, xbar[n:] - qdm, rows) + delta
-    slope = terms.phi / controller.config.adaptation.eps
-    kappa = coupling * robust_gain(controller, ts, vartheta, terms.phi)
+    s_pred = sliding_prediction(e_pos, e_vel, rows) + delta
+    slope = phi / controller.config.adaptation.eps
+    kappa = coupling * robust_gain(controller, ts, vartheta, phi)
     s_next = implicit_sliding(s_pred, kappa, slope)
     return ca.tanh(s_next * slope), [delta, s_next]
+
+
+def lag_factor(delay: int, filter_samples: float) -> float:
+    """How much more the implicit step assumes its robust term moves s_i when the loop lags:
+    1 + 2 delay + filter_samples. The deadbeat fraction a of x_{k+1} = x_k - a x_{k-d} is
+    stable only for a < 2 sin(pi / (2 (2d + 1))) (1 at d = 1), so a delay of d samples takes
+    a = 1 / (1 + 2d); the velocity filter's time constant (in samples) lags qd likewise.
+    Measured at 1 kHz (nominal-clean): delay 1 with 3: 10-20 s RMS 0.0002 / 0.0005 rad
+    (0.15 / 0.20 with 1); 65 536 counts and T_f = 2 ms with 3: 0.0023 / 0.0031 (0.048 /
+    0.135 with 1)."""
+    return 1.0 + 2.0 * delay + filter_samples

@@ -152,10 +152,20 @@ def vartheta_rate_raw(
     vartheta0: float,
     sigma2: float,
     r_vartheta: float,
+    leak: float = 0.0,
 ) -> ca.MX:
     """gate (phi varphi_i s_i - sigma2 (vartheta_i - vartheta0_i)) / r_vartheta_i: the raw
-    rate of joint i's robust gain before the projection (eqs. 26, 28), dead zone included."""
-    return gate * (phi * varphi * s - sigma2 * (vartheta - vartheta0)) / r_vartheta
+    rate of joint i's robust gain before the projection (eqs. 26, 28), dead zone included.
+
+    `leak` > 0 (`Adaptation.vartheta_leak`, not the paper's) adds - leak (vartheta_i -
+    vartheta0_i) / r_vartheta_i outside the gate: a leakage that acts inside the dead zone
+    too. Under measurement noise phi varphi_i s_i >= 0 whenever the gate is open, and the
+    paper's sigma2 acts only then, so vartheta only ever ratchets up (docs/discrete-rmfc.md,
+    "Long runs"). leak = 0 builds the paper's expression exactly."""
+    raw = gate * (phi * varphi * s - sigma2 * (vartheta - vartheta0)) / r_vartheta
+    if leak == 0.0:
+        return raw
+    return raw - (leak / r_vartheta) * (vartheta - vartheta0)
 
 
 def box_distance(value: ca.MX, lower: float, upper: float) -> ca.MX:

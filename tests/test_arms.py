@@ -222,6 +222,13 @@ def test_simulate_command_on_a_urdf_writes_paper_outputs(capsys: pytest.CaptureF
     assert summary[0]["scenario"] == "nominal-clean"
     data = np.load(out / "nominal-clean" / "results.npz")
     assert data["q"].shape[1] == 3 and np.isclose(data["t"][-1], 0.5)
+    # the limits used (issue 12): position use of the URDF's [-2, 2] range from the stored
+    # trajectory; arm_to_urdf writes no effort or velocity where the arm has none (UNLIMITED)
+    use = summary[0]["limit_use"]
+    assert use["range"] == pytest.approx(list(np.abs(data["q"]).max(axis=0) / 2.0))
+    assert use["range_margin"] == pytest.approx(list(2.0 - np.abs(data["q"]).max(axis=0)))
+    assert use["in_range"] == [True] * 3
+    assert use["velocity"] == pytest.approx(list(np.abs(data["qd"]).max(axis=0) / 1e6))
     for name in ("fig5_reference.png", "fig6_tracking_clean.png", "joints.png", "run.json"):
         assert (out / name).is_file()
 

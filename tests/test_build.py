@@ -223,6 +223,35 @@ def test_adaptation_law_matches_spec_formula_inside_the_box():
         assert vartheta_dot[i] == pytest.approx(expected_v, rel=1e-10)
 
 
+def test_vartheta_leak_acts_inside_the_dead_zone_by_its_closed_form():
+    # inside the dead zone the paper's law freezes vartheta; the leak (not the paper's)
+    # relaxes it at - leak (vartheta_i - vartheta0_i) / r_vartheta_i, theta still frozen
+    leak = 0.05
+    ad = replace(Adaptation(), vartheta_leak=leak, r_vartheta=(1.0, 2.5))
+    config = small_config(adaptation=ad)
+    ctrl = build_controller(config)
+    rng = np.random.default_rng(16)
+    theta = random_theta(rng, config, ctrl.rules)
+    theta0 = random_theta(rng, config, ctrl.rules)
+    vartheta = np.array([11.0, 14.0])
+    xbar, qm, qdm = _adaptation_point(rng, ctrl, 0.5 * np.array(ad.d0))
+    theta_dot, vartheta_dot = (
+        np.asarray(v).ravel()
+        for v in ctrl.adaptation(xbar, qm, qdm, theta, vartheta, 0.2, [50.0, -30.0], theta0)
+    )
+    assert np.all(theta_dot == 0.0)
+    expected = -leak * (vartheta - np.array(ad.vartheta0)) / np.array(ad.r_vartheta)
+    np.testing.assert_allclose(vartheta_dot, expected, rtol=1e-14)
+    # outside the dead zone it adds to the paper's rate (spec Section 4's formula)
+    plain = build_controller(small_config(adaptation=replace(ad, vartheta_leak=0.0)))
+    xbar, qm, qdm = _adaptation_point(rng, ctrl, [1.5 * ad.d0[0], -1.5 * ad.d0[1]])
+    with_leak = np.asarray(ctrl.adaptation(xbar, qm, qdm, theta, vartheta, 0.2, [5.0, 3.0],
+                                           theta0)[1]).ravel()
+    paper = np.asarray(plain.adaptation(xbar, qm, qdm, theta, vartheta, 0.2, [5.0, 3.0],
+                                        theta0)[1]).ravel()
+    np.testing.assert_allclose(with_leak - paper, expected, rtol=1e-9, atol=1e-12)
+
+
 def test_projection_scales_outward_derivatives_only():
     value = ca.DM([0.5, 1.0, 1.0 + 0.0025, 1.0 + 0.0025, 1.0 + 0.005, 1.2, -0.0025, -0.01])
     raw = ca.DM([3.0, 3.0, 3.0, -3.0, 3.0, 3.0, -3.0, 2.0])
@@ -505,6 +534,9 @@ def test_paper_config_is_valid():
         ({"adaptation": replace(Adaptation(), d0=(1.0,))}, "adaptation.d0 has 1 entries"),
         ({"adaptation": replace(Adaptation(), r_omega=(0.0, 1.0))}, "adaptation.r_omega[0]"),
         ({"adaptation": replace(Adaptation(), sigma1=-0.1)}, "adaptation.sigma1"),
+        ({"adaptation": replace(Adaptation(), vartheta_leak=-0.1)}, "adaptation.vartheta_leak"),
+        ({"adaptation": replace(Adaptation(), vartheta_leak=float("nan"))},
+         "adaptation.vartheta_leak"),
         ({"adaptation": replace(Adaptation(), vartheta0=(40.0, 20.0))}, "adaptation.vartheta0[0]"),
         (
             {"disturbance": replace(Disturbance(), velocity_gain=((1.0,), (1.0, 2.0)))},

@@ -7,10 +7,12 @@ import math
 import textwrap
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 import derive
 from derive import ArmError, DHLink, PlanarLink
+from derive.arm import shift_joint_zeros
 
 PLANAR = """\
 kind = "planar"
@@ -266,3 +268,31 @@ def test_dataclass_accepts_numpy_values():
         np.eye(3) * 0.01)])
     assert arm.links[0].inertia == ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.01))
     assert type(arm.links[0].mass) is float and arm.gravity == (0.0, 0.0, -9.81)
+
+
+# --- arms made from arms (issue 12) -----------------------------------------------------------
+
+
+def test_shifted_dh_joint_zeros_give_the_same_dynamics() -> None:
+    """H, g and the forward dynamics of ur5_like measured from zeros c, at q', equal the
+    original's at q' + c (a DH joint's zero goes into theta); ranges move alike."""
+    arm = derive.shipped_arm("ur5_like")
+    zeros = (0.3, -1.1, 0.0, 2.0, -0.4, 0.7)
+    shifted = shift_joint_zeros(arm, zeros)
+    assert [link.theta for link in shifted.links] == pytest.approx(
+        [link.theta + c for link, c in zip(arm.links, zeros, strict=True)])
+    a, b = derive.derive_dynamics(arm), derive.derive_dynamics(shifted)
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        q, qd, tau = rng.uniform(-1, 1, (3, 6))
+        assert np.allclose(b.mass_matrix(q), a.mass_matrix(q + zeros), rtol=1e-12, atol=1e-13)
+        assert np.allclose(b.gravity(q), a.gravity(q + zeros), rtol=1e-12, atol=1e-12)
+        assert np.allclose(b.forward_dynamics(q, qd, tau), a.forward_dynamics(q + zeros, qd, tau),
+                           rtol=1e-10, atol=1e-10)
+
+
+def test_planar_joint_zero_cannot_move() -> None:
+    arm = derive.paper_arm()
+    assert shift_joint_zeros(arm, (0.0, 0.0)) == arm
+    with pytest.raises(derive.ArmError, match="link 2: a planar chain has no joint offset"):
+        shift_joint_zeros(arm, (0.0, 0.5))

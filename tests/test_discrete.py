@@ -35,8 +35,11 @@ def random_inputs(controller, rng, scale=1.0, discretisation="explicit"):
 
 @pytest.mark.parametrize("rule_base", ["per-joint", "grid"])
 def test_explicit_is_the_exported_step_bit_for_bit(rule_base):
+    """The explicit step from the controller's Functions (`export.sampled_step`, the
+    explicit package's reference) and from `controller_terms` + laws (the path of the
+    implicit and clamped steps, here with limits that never bind): the same bits."""
     c = paper_controller(rule_base)
-    ours = discrete.discrete_step(c, 1e-3, "explicit")
+    ours = discrete.discrete_step(c, 1e-3, "explicit", effort=np.full(c.n, np.inf))
     theirs = export.sampled_step(c, 1e-3)
     rng = np.random.default_rng(1)
     for k in range(20):

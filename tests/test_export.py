@@ -9,6 +9,7 @@ The golden packages under generated/ are rewritten with RMFC_UPDATE_GOLDEN=1 (or
 from __future__ import annotations
 
 import difflib
+import functools
 import os
 import re
 import shutil
@@ -20,11 +21,12 @@ import numpy as np
 import pytest
 
 import derive
-from rmfc_codegen import export
+from rmfc_codegen import discrete, export
 from rmfc_codegen.build import build_controller
 from rmfc_codegen.cli import main
 from rmfc_codegen.errors import ExportOptionsError
 from rmfc_codegen.experiments.sampled_loop import (
+    Devices,
     casadi_run,
     plant_integrator,
     reference_trajectory,
@@ -97,11 +99,27 @@ def paper():
     return config, controller, theta0, plant, x0
 
 
+@functools.cache
+def paper_coupling() -> float:
+    """rho of the packages' implicit step: `discrete.design_coupling` of the paper arm's
+    own model (the golden packages are designed on the real arm, paper_2link)."""
+    arm = derive.paper_arm()
+    controller = build_controller(export.config_for(arm, ExportOptions()))
+    return discrete.design_coupling(controller, derive.derive_dynamics(arm).H)
+
+
+def casadi_step(controller, effort=None) -> ca.Function:
+    """The packages' step (implicit, the default) in CasADi: `discrete.discrete_step`."""
+    return discrete.discrete_step(controller, TS, export.DEFAULT_DISCRETISATION, effort,
+                                  paper_coupling())
+
+
 @pytest.fixture(scope="module")
 def casadi_reference(paper):
     """The sampled-data loop with the step evaluated by CasADi (the reference)."""
     _, controller, theta0, plant, x0 = paper
-    return casadi_run(controller, plant, theta0, x0, round(HORIZON / TS), TS)
+    devices = Devices(export.DEFAULT_DISCRETISATION, coupling=paper_coupling())
+    return casadi_run(controller, plant, theta0, x0, round(HORIZON / TS), TS, devices=devices)
 
 
 def host(packages, precision: str) -> HostController:
@@ -499,8 +517,8 @@ def test_embedded_step_equals_sampled_step(rule_base):
 
 def test_first_step_matches_casadi(packages, paper, precision):
     _, controller, theta0, _, x0 = paper
-    step = export.sampled_step(controller, TS)
-    z0 = export.initial_z(controller, theta0)
+    step = casadi_step(controller)
+    z0 = export.initial_z(controller, theta0, export.DEFAULT_DISCRETISATION)
     xbar = x0 + np.array([0.1, -0.2, 0.3, -0.4])
     z1, tau = (np.asarray(v).ravel() for v in step(z0, xbar, 0.25, theta0))
     ctl = host(packages, precision)
@@ -512,37 +530,37 @@ def test_first_step_matches_casadi(packages, paper, precision):
 
 
 def test_closed_loop_double_matches_casadi(packages, paper, casadi_reference):
-    """20 s sampled-data loop (CVODES plant): exported C through cffi vs the CasADi step."""
+    """20 s sampled-data loop (CVODES plant): exported C through cffi vs the CasADi step
+    (`discrete.discrete_step`, implicit): the same operations in the same order, so the
+    same bits at every sample, q and tau alike."""
     _, _, _, plant, x0 = paper
     ctl = host(packages, "double")
     got = run(plant, ctl.as_step_fn(), x0, len(casadi_reference.tau), TS)
     assert not got.status.any()
-    assert np.abs(got.q - casadi_reference.q).max() <= 1e-10
+    np.testing.assert_array_equal(got.tau, casadi_reference.tau)
+    np.testing.assert_array_equal(got.q, casadi_reference.q)
 
 
 def test_closed_loop_float_matches_casadi(packages, paper, casadi_reference):
-    """Float C vs the double CasADi loop over 20 s.
+    """Float C vs the double CasADi loop over 20 s (implicit step).
 
-    The sampled loop chatters (tanh(s phi / eps), eps = 0.005) and is sensitive to rounding:
-    only rounding the double controller's initial state to float moves q by 1.6e-3 rad
-    within 0.5 s and by 0.047 rad within 20 s (measured), so a pointwise 1e-3 rad over 20 s
-    is out of reach for any float controller. Checked instead: pointwise 1e-3 rad over the
-    first second (measured 4.6e-4), the same tracking quality (RMS of q - qM over 10-20 s
-    within 15 % of the double loop's per joint; measured 0.1 % and 3.6 %), and a max
-    deviation of 0.2 rad over 20 s (measured 0.073).
+    The explicit step chattered (tanh(s phi / eps) with a loop gain per sample above 2), so
+    rounding the initial state to float moved q by 0.047 rad within 20 s and only the
+    tracking quality could be compared. The implicit robust term is a contraction per
+    sample (docs/discrete-rmfc.md), so float rounding (6e-8 relative) stays small: checked
+    pointwise 1e-4 rad over the whole 20 s (measured 1.1e-6) and the RMS of q - qM over
+    10-20 s within 1 % of the double loop's per joint (measured 0.003 %).
     """
     _, controller, _, plant, x0 = paper
     ctl = host(packages, "float")
     got = run(plant, ctl.as_step_fn(), x0, len(casadi_reference.tau), TS)
     assert not got.status.any()
-    err = np.abs(got.q - casadi_reference.q).max(axis=1)
-    assert err[: round(1.0 / TS) + 1].max() <= 1e-3
-    assert err.max() <= 0.2
+    assert np.abs(got.q - casadi_reference.q).max() <= 1e-4
     qm = reference_trajectory(controller, len(casadi_reference.tau), TS)
     half = len(qm) // 2
     rms_float = np.sqrt(np.mean((got.q - qm)[half:] ** 2, axis=0))
     rms_double = np.sqrt(np.mean((casadi_reference.q - qm)[half:] ** 2, axis=0))
-    np.testing.assert_allclose(rms_float, rms_double, rtol=0.15)
+    np.testing.assert_allclose(rms_float, rms_double, rtol=0.01)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
@@ -592,14 +610,18 @@ def test_two_controllers_do_not_interfere(packages):
         assert not np.array_equal(ta, tb)
 
 
-def test_sampled_cli_runs_both_controllers(tmp_path, capsys):
-    """`rmfc sampled`: the exported and the CasADi controller give the same loop (double)."""
+@pytest.mark.parametrize("discretisation, solver", [
+    ("implicit", "cvodes"), ("explicit", "cvodes"), ("implicit", "rk4")])
+def test_sampled_cli_runs_both_controllers(tmp_path, capsys, discretisation, solver):
+    """`rmfc sampled`: the exported and the CasADi controller give the same loop (double),
+    in either discretisation (issue 11: both forms in both controllers), on either plant
+    solver (rk4: the exported controller's whole loop in C, `experiments.c_loop`)."""
     arm = Path(derive.__path__[0]) / "arms" / "paper_2link.toml"
     outs = {}
     for controller in ("exported", "casadi"):
         out = tmp_path / controller
         args = ["sampled", str(arm), "--horizon", "0.2", "--controller", controller,
-                "--discretisation", "explicit"]  # (the exported C's step, issue 11)
+                "--discretisation", discretisation, "--plant-solver", solver]
         assert main([*args, "--out", str(out)]) == 0
         csv = out / "results.csv"
         outs[controller] = np.loadtxt(csv, delimiter=",", skiprows=1)

@@ -69,8 +69,9 @@ def status(ctl: HostController, name: str) -> int:
 
 
 def box(controller, precision: str) -> tuple[np.ndarray, np.ndarray]:
-    """The bounds of z the step keeps, rounded as the package's literals are."""
-    lo, hi = export.step.theta_box(controller)
+    """The bounds of z the step keeps, rounded as the package's literals are (the packages'
+    default implicit step: delta and s^ unbounded)."""
+    lo, hi = export.step.theta_box(controller, export.DEFAULT_DISCRETISATION)
     if precision == "float":
         lo, hi = lo.astype(np.float32).astype(float), hi.astype(np.float32).astype(float)
     return lo, hi

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import derive
-from rmfc_codegen.experiments import presets
+from rmfc_codegen.experiments import presets, runner
 from rmfc_codegen.experiments.experiment import ExperimentError, check_experiment
 from rmfc_codegen.experiments.sampled_loop import pinocchio_plant, plant_integrator
 from tests.conftest import require
@@ -44,8 +44,21 @@ def test_engines_agree_on_an_unperturbed_arm(name: str) -> None:
     assert np.abs(states[0] - states[1]).max() < AGREE * moved
 
 
-def test_pinocchio_engine_needs_the_exported_controller() -> None:
+def test_casadi_controller_closes_the_loop_on_either_engine() -> None:
+    # the Pinocchio step enters the CasADi controller's folded period as a Callback; the
+    # two closed loops then differ only by the plants' integration error
+    arm = derive.shipped_arm("paper_2link_nominal")
+    runs = [runner.run(check_experiment(presets.sampled_experiment(
+        arm, horizon=0.3, controller="casadi", rule_base="per-joint", theta0="nominal",
+        plant_engine=engine))).trajectory for engine in ("derive", "pinocchio")]
+    moved = np.abs(runs[0].q - runs[0].q[0]).max()
+    assert moved > 1e-2 and np.all(np.isfinite(runs[1].q))
+    assert np.abs(runs[0].q - runs[1].q).max() < AGREE * moved
+
+
+def test_pinocchio_engine_refuses_friction() -> None:
     arm = derive.shipped_arm("paper_2link")
-    with pytest.raises(ExperimentError, match="--plant-engine pinocchio runs with"):
+    with pytest.raises(ExperimentError, match="--plant-engine pinocchio: joint friction"):
         check_experiment(presets.sampled_experiment(arm, horizon=0.1, controller="casadi",
-                                                    plant_engine="pinocchio"))
+                                                    plant_engine="pinocchio",
+                                                    viscous=(1.0, 1.0)))

@@ -125,7 +125,6 @@ def test_payload_on_a_urdf_link_moves_mass_and_centre():
     (["--effort", "10"], "--effort"),
     (["--quantisation", "1"], "--quantisation"),
     (["--delay", "-1"], "--delay"),
-    (["--controller", "exported", "--discretisation", "implicit"], "--discretisation"),
     (["--plant", "planar_3link"], "plant"),
 ])
 def test_bad_sampled_options_are_one_message(argv, words, capsys):
@@ -190,3 +189,15 @@ def test_lag_factor_slows_the_implicit_term_for_delay_and_filter():
     assert sampled_loop.lag_factor(0, 2.0) == 3.0  # T_f = 2 ms at 1 kHz
     for d in range(1, 6):  # the deadbeat fraction stays below the delay's stability bound
         assert 1 / sampled_loop.lag_factor(d, 0.0) < 2 * np.sin(np.pi / (2 * (2 * d + 1)))
+
+
+def test_limit_use_reports_the_clamped_effort():
+    """With --effort the summary's effort use is max |tau| / the limit tau was clamped to:
+    exactly 1 on a joint that saturated (the paper arm has no effort fields of its own)."""
+    from_run = runner.run(check_experiment(presets.sampled_experiment(
+        derive.paper_arm(), horizon=0.3, controller="casadi", effort=(60.0, 20.0))))
+    use = from_run.summary["limit_use"]["effort"]
+    tau = np.asarray(from_run.trajectory.tau)
+    np.testing.assert_allclose(use, np.abs(tau).max(axis=0) / np.array([60.0, 20.0]),
+                               rtol=1e-15)
+    assert max(use) == 1.0

@@ -14,7 +14,7 @@ import pytest
 
 import derive
 from derive.pinocchio_model import PinocchioArm, random_states, relative_errors, robots_dir
-from derive.urdf import read_urdf
+from derive.urdf import arm_to_urdf, load_any, read_urdf
 from tests.conftest import require
 
 require("pinocchio")
@@ -130,3 +130,58 @@ def _toml_lines(data: dict) -> list[str]:
     for link in data["links"]:
         lines += ["", "[[links]]"] + [f"{k} = {value(v)}" for k, v in link.items()]
     return lines
+
+
+# --- the [chain] selection of an arm written by hand (issue 12, item 1) ---------------------
+
+UR5_LIKE = derive.arm_path("ur5_like")
+
+
+def _with_chain(tmp_path: Path, chain: str) -> Path:
+    path = tmp_path / "ur5_like_chain.toml"
+    path.write_text(UR5_LIKE.read_text() + "\n[chain]\n" + chain + "\n")
+    return path
+
+
+def test_toml_lock_matches_pinocchio_reduced_model(tmp_path: Path) -> None:
+    """A hand-written DH arm with its wrist_2 joint locked at 0.3 rad ([chain] lock) against
+    Pinocchio's buildReducedModel of the full arm's URDF locked at the same value."""
+    arm = derive.load_arm(UR5_LIKE)
+    sub = load_any(_with_chain(tmp_path, "lock = { wrist_2 = 0.3 }"))
+    assert sub.kind == "frames" and sub.n == 5
+    assert [link.joint_name for link in sub.links] == [
+        "shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_3"]
+    # the locked link's mass went into the link before it
+    assert sub.links[3].mass == pytest.approx(arm.links[3].mass + arm.links[4].mass)
+    full = tmp_path / "full.urdf"
+    full.write_text(arm_to_urdf(arm))
+    reference = PinocchioArm.from_urdf(full, [link.joint_name for link in sub.links],
+                                       (0.0, 0.0, -9.81), {"wrist_2": 0.3})
+    worst = relative_errors(derive.derive_dynamics(sub), reference,
+                            random_states(sub, np.random.default_rng(7), SAMPLES))
+    assert max(worst.values()) < RTOL, worst
+
+
+def test_toml_tip_and_base_cut_the_chain(tmp_path: Path) -> None:
+    sub = load_any(_with_chain(tmp_path, 'tip = "forearm"'))
+    assert [link.name for link in sub.links] == ["base_shoulder", "upper_arm", "forearm"]
+    sub = load_any(_with_chain(tmp_path, 'base = "upper_arm"'))
+    assert [link.joint_name for link in sub.links] == ["elbow", "wrist_1", "wrist_2", "wrist_3"]
+
+
+@pytest.mark.parametrize(("chain", "message"), [
+    ('lock = { wrist_9 = 0.0 }', 'locked joint "wrist_9" is not a joint of the arm'),
+    ('tip = "hand"', 'tip link "hand" is not a link of the arm'),
+    ('base = "wrist3"\ntip = "forearm"', 'base link "wrist3" is not on the path'),
+    ('lock = { wrist_2 = "x" }', '"lock" joint "wrist_2" must be a finite number'),
+    ('root = "base"', 'unknown field "root"'),
+])
+def test_toml_selection_errors_name_the_link_or_joint(tmp_path: Path, chain: str,
+                                                     message: str) -> None:
+    with pytest.raises(derive.ArmError, match=message.replace("(", r"\(")):
+        load_any(_with_chain(tmp_path, chain))
+
+
+def test_load_arm_refuses_a_selection_it_cannot_cut(tmp_path: Path) -> None:
+    with pytest.raises(derive.ArmError, match=r"\[chain\] selection"):
+        derive.load_arm(_with_chain(tmp_path, "lock = { wrist_2 = 0.3 }"))

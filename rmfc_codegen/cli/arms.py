@@ -15,14 +15,17 @@ from rmfc_codegen.cli import guards
 from rmfc_codegen.cli.common import (
     OutputClaim,
     add_force_argument,
+    add_plant_arguments,
     add_selection_arguments,
     announce_backend,
     arm_limits,
+    centred_arms,
     claim_output_dir,
     float_argument,
     load_arm_argument,
 )
 from rmfc_codegen.design import DEFAULT_LABELS, PATH_HORIZON, VARTHETA_FACTOR, rules_per_joint
+from rmfc_codegen.errors import UserError
 from rmfc_codegen.experiments import metrics, presets, runner, setup, writer
 from rmfc_codegen.experiments.experiment import (
     CONTINUOUS_BACKENDS,
@@ -89,17 +92,17 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--method", choices=CONTINUOUS_METHODS, default="rk4",
                      help="integrator: rk4 (default) or ros2 (linearly implicit in the tanh "
                           "layer; backends driver and vm)")
+    add_plant_arguments(sim)
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     add_force_argument(sim)
     sim.set_defaults(func=simulate_command)
 
 
-def _setup_from(args: argparse.Namespace) -> setup.ArmSetup:
-    path, arm = load_arm_argument(args.arm, args=args)
+def _setup_from(args: argparse.Namespace, arm: object, name: str) -> setup.ArmSetup:
     return setup.setup_for(arm, arm_limits(arm), rule_base=args.rule_base,
                            labels=args.labels, reference_file=args.reference, noise=args.noise,
                            disturbance=not args.no_disturbance, seed=args.seed, step=args.step,
-                           name=arm.name or path.stem, vartheta_factor=args.vartheta_factor)
+                           name=name, vartheta_factor=args.vartheta_factor)
 
 
 def _check_cheap(args: argparse.Namespace) -> tuple[str, object]:
@@ -124,7 +127,7 @@ def generate_command(args: argparse.Namespace) -> int:
     slow = guards.derive_estimate(arm.n) > 2.0 or rules > 1000  # else done in ~2 s
     if slow:
         print(f"deriving and configuring {name} ...", file=sys.stderr, flush=True)
-    arm_setup = _setup_from(args)
+    arm_setup = _setup_from(args, centred_arms(arm, None)[0], name)
     if slow:
         print(f"building, generating and compiling {arm.n} joints, {rules:,} rules per "
               "joint ...", file=sys.stderr, flush=True)
@@ -142,11 +145,19 @@ def simulate_command(args: argparse.Namespace) -> int:
     claim = claim_output_dir(args.out or f"rmfc-simulate-{setup.c_name(name)}", "simulate",
                              writer.planned_files([run_name], joints=True,
                                                   extra=["config.txt"]), force=args.force)
-    arm_setup = _setup_from(args)
+    plant = None if args.plant is None else load_arm_argument(args.plant, "--plant",
+                                                              args=args)[1]
+    presets.check_perturbation(args.payload, args.mass_scale)
+    if plant is not None and plant.n != arm.n:
+        raise UserError(f"--plant: {plant.n} joints, the design model {arm.n}: they must "
+                        "be the same")
+    model, plant, zeros = centred_arms(arm, presets.default_plant(arm) if plant is None else plant)
+    arm_setup = _setup_from(args, model, name)
     guards.check_offset(args.offset, arm_setup.ranges)
     experiment = check_experiment(presets.arm_experiment(
         arm_setup, horizon=args.horizon, theta0=args.theta0, seed=args.seed,
-        offset=args.offset, backend=args.backend, method=args.method))
+        offset=args.offset, backend=args.backend, method=args.method, plant=plant,
+        payload=args.payload, mass_scale=args.mass_scale))
     backend = announce_backend(args.backend)
     start = time.perf_counter()
     result = runner.run(experiment, progress=not args.quiet)
@@ -156,7 +167,7 @@ def simulate_command(args: argparse.Namespace) -> int:
             "rules_per_joint": rules_per_joint(arm_setup.config.rule_base, arm_setup.config.n,
                                                args.labels),
             "seconds": round(time.perf_counter() - start, 3), "ranges": arm_setup.ranges,
-            "config": repr(arm_setup.config)}
+            "config": repr(arm_setup.config), "joint_zeros": list(zeros)}
     out = claim.path
     written = writer.write_results(out, [result], meta, joints_title=arm_setup.name)
     written.append(writer.write_text(out / "config.txt", repr(arm_setup.config) + "\n"))

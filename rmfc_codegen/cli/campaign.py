@@ -1,11 +1,15 @@
 """`rmfc campaign SPEC.toml --out DIR`: a Monte-Carlo campaign on Dask.
 
-The spec is read and every run validated first (`experiments.campaign`); the runs go to a
-LocalCluster started here (one worker process per core, or `--workers`) or to an existing
-cluster (`--scheduler`); each finished run is a Parquet row in DIR/rows at once, and a rerun
-into the same DIR skips them (`experiments.campaign_engine`); at the end DIR/results.parquet,
-summary.md, worst_runs.csv and the figures (`experiments.campaign_report`). Dask and pyarrow
-are the optional `[campaign]` extra; without them the command says so in one line.
+The spec is read and every run validated first (`experiments.campaign_spec`,
+`experiments.campaign`); the runs go to a LocalCluster started here (one worker process per
+core, or `--workers`) or to an existing cluster (`--scheduler`, which gets the compiled
+models shipped: `experiments.campaign_ship`); each finished run is a Parquet row in DIR/rows
+at once, and a rerun into the same DIR skips them (`experiments.campaign_engine`); at the end
+DIR/results.parquet, summary.md, worst_runs.csv and the figures
+(`experiments.campaign_report`). After Ctrl-C (exit code 130) the finished rows and
+results.parquet are on disk and recorded as this command's, so a rerun without --force
+resumes them. Dask and pyarrow are the optional `[campaign]` extra; without them the command
+says so in one line.
 """
 
 from __future__ import annotations
@@ -71,6 +75,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=campaign_command)
 
 
+def engine_files(out: Path) -> list[Path]:
+    """What the engine wrote into the campaign folder: results, rows, trajectories."""
+    found = [out / campaign_engine.RESULTS] if (out / campaign_engine.RESULTS).is_file() else []
+    found += sorted((out / campaign_engine.ROWS).glob("*.parquet"))
+    return found + sorted((out / campaign_engine.TRAJECTORIES).glob("*.npz"))
+
+
 def campaign_command(args: argparse.Namespace) -> int:
     """Validate, run, report; exit code 1 if a run of the campaign failed, else 0."""
     if campaign_engine is None:
@@ -88,22 +99,25 @@ def campaign_command(args: argparse.Namespace) -> int:
     engine = args.scheduler or f"local cluster, {args.workers or 'one worker per core'}"
     print(f"campaign {spec.name}: {len(runs)} runs, {sum(r.key in done for r in runs)} on disk "
           f"already; {engine}", file=sys.stderr, flush=True)
-    outcome = campaign_engine.run_campaign(
-        runs, out, scheduler=args.scheduler, workers=args.workers,
-        keep_trajectories=args.keep_trajectories, progress=not args.quiet,
-        retry_errors=args.retry_errors)
+    try:
+        outcome = campaign_engine.run_campaign(
+            runs, out, scheduler=args.scheduler, workers=args.workers,
+            keep_trajectories=args.keep_trajectories, progress=not args.quiet,
+            retry_errors=args.retry_errors)
+    except KeyboardInterrupt:  # the finished rows are this command's: a rerun resumes them
+        claim.commit([*(out / name for name in claim.previous if (out / name).exists()),
+                      *engine_files(out)])
+        raise
     rows = outcome.table.to_pylist()
     text, written = campaign_report.write_report(out, rows)
     written.append(write_text(out / "spec.toml", Path(args.spec).read_text()))
     meta = {"name": spec.name, "spec": str(args.spec), "version": rmfc_codegen.__version__,
             "runs": outcome.total, "skipped": outcome.skipped, "ran": outcome.ran,
             "failed_now": outcome.failed, "seconds": round(outcome.seconds, 3),
-            "engine": engine, "max_runs": args.max_runs}
+            "engine": engine, "max_runs": args.max_runs,
+            "shipped_cache_entries": outcome.shipped}
     written.append(write_text(out / "campaign.json", json.dumps(meta, indent=2) + "\n"))
-    written.append(out / campaign_engine.RESULTS)
-    written += sorted((out / campaign_engine.ROWS).glob("*.parquet"))
-    written += sorted((out / campaign_engine.TRAJECTORIES).glob("*.npz"))
-    claim.commit(written)
+    claim.commit(written + engine_files(out))
     print(text)
     print(f"{outcome.ran} runs now ({outcome.failed} failed), {outcome.skipped} skipped, "
           f"{outcome.seconds:.1f} s; written to {out.resolve()}")

@@ -15,10 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import derive
+from derive.singular import mass_matrix_problems
 from rmfc_codegen import export
 from rmfc_codegen.config import RULE_BASES
+from rmfc_codegen.design import joint_ranges
 from rmfc_codegen.errors import UserError
-from rmfc_codegen.experiments import runner
+from rmfc_codegen.experiments import presets, runner
 from rmfc_codegen.experiments.writer import write_text
 
 
@@ -172,6 +174,34 @@ def claim_output_dir(out: str | Path, command: str, planned: Iterable[str], *,
     return OutputClaim(path, command, previous, manifest)
 
 
+def add_plant_arguments(p: argparse.ArgumentParser) -> None:
+    """--plant, --payload, --mass-scale: the arm being controlled, which need not be the
+    design model (issue 11; `experiments.perturb`). Nothing of it reaches the controller."""
+    p.add_argument("--plant", metavar="ARM",
+                   help="the arm being controlled (file or shipped name; default: the "
+                        "paper's real arm for paper_2link_nominal, else ARM itself)")
+    p.add_argument("--payload", type=float_argument, default=0.0, metavar="KG",
+                   help="point mass at the plant's last link, kg (default 0)")
+    p.add_argument("--mass-scale", type=float_argument, default=1.0,
+                   help="every plant link's mass and inertia times this (default 1)")
+
+
+def centred_arms(model: object, plant: object | None) -> tuple[object, object, tuple[float, ...]]:
+    """`presets.centred_arms`: the joints whose range keeps 0 too close to a limit (or whose
+    axes would align at 0) measured from a centre, so that the default reference swings
+    inside every range; says so on stderr, since q is then reported from that centre."""
+    ranges = joint_ranges(model.joint_types, arm_limits(model))
+    if mass_matrix_problems(model, derive.derive_dynamics(model), ranges):
+        # leave the arm as it is: `setup.setup_for` refuses it with the link named
+        return model, model if plant is None else plant, (0.0,) * model.n
+    model, plant, zeros = presets.centred_arms(model, plant)
+    if any(zeros):
+        shown = ", ".join(f"{z:.4g}" for z in zeros)
+        print(f"rmfc: joints measured from their reference centres ({shown}); q in the "
+              "outputs is q_urdf - centre (run.json: joint_zeros)", file=sys.stderr)
+    return model, plant, zeros
+
+
 def add_force_argument(p: argparse.ArgumentParser) -> None:
     """--force: replace files in the output folder that this command did not write."""
     p.add_argument("--force", action="store_true",
@@ -213,6 +243,13 @@ def add_controller_arguments(p: argparse.ArgumentParser) -> None:
                         "grid (the paper's K^(2n) rules, n <= 3)")
     p.add_argument("--seed", type=int, default=export.DEFAULT_SEED,
                    help=f"seed of the random theta0 (default {export.DEFAULT_SEED})")
+    p.add_argument("--vartheta-leak", type=float_argument, default=0.0, metavar="L",
+                   help="leakage of vartheta toward vartheta0 that acts inside the dead zone "
+                        "too, 1/s (default 0: the paper's law); with --omega-min it keeps "
+                        "long noisy runs from drifting (docs/discrete-rmfc.md, Long runs)")
+    p.add_argument("--omega-min", type=float_argument, nargs="+", metavar="W",
+                   help="lower bound of the omega box per joint (default: the design's; "
+                        "the paper's 0.01)")
     p.add_argument("--theta0", choices=export.THETA0_SOURCES, default="random",
                    help="random (paper Section V, default) or fitted to the arm file's model "
                         "(Remark 4)")

@@ -43,6 +43,23 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     gate.add_argument("--dq-max", type=float, nargs="+", metavar="DQ",
                       help="largest accepted jump of q between samples (default: 20 x the "
                            "default qd_max x Ts)")
+    step = p.add_argument_group("the step's discretisation and actuators (issue 11)")
+    step.add_argument("--discretisation", choices=export.DISCRETISATIONS,
+                      default=export.DEFAULT_DISCRETISATION,
+                      help="the robust term per sample: implicit (backward Euler, default) or "
+                           "explicit; docs/discrete-rmfc.md")
+    step.add_argument("--effort", type=float, nargs="+", metavar="LIMIT",
+                      help="per-joint torque limits (N m or N) the step clamps tau to, "
+                           "holding the adaptation of a clamped joint (default: the arm's "
+                           "effort fields where every joint has one)")
+    step.add_argument("--no-effort-clamp", action="store_true",
+                      help="never clamp tau (default: clamp where limits are known)")
+    step.add_argument("--delay", type=int, default=0, metavar="SAMPLES",
+                      help="the firmware's computation delay in samples the implicit step "
+                           "is designed for (default 0)")
+    step.add_argument("--velocity-filter", type=float, default=0.0, metavar="SECONDS",
+                      help="time constant of the firmware's velocity filter the implicit "
+                           "step is designed for (default 0: measured qd)")
     add_controller_arguments(p)
     add_force_argument(p)
     p.set_defaults(func=export_command)
@@ -58,7 +75,11 @@ def export_command(args: argparse.Namespace) -> int:
         prefix=args.prefix, precision=args.precision, sample_time=args.sample_time,
         rule_base=args.rule_base, seed=args.seed, theta0=args.theta0,
         q_min=_per_joint(args.q_min), q_max=_per_joint(args.q_max),
-        qd_max=_per_joint(args.qd_max), dq_max=_per_joint(args.dq_max)))
+        qd_max=_per_joint(args.qd_max), dq_max=_per_joint(args.dq_max),
+        discretisation=args.discretisation, effort=_per_joint(args.effort),
+        effort_clamp=not args.no_effort_clamp, delay=args.delay,
+        velocity_filter=args.velocity_filter, vartheta_leak=args.vartheta_leak,
+        omega_min=_per_joint(args.omega_min)))
     prepare_output_dir(args.out)  # a bad --out fails before the export's work
     report = export.export_report(args.arm, options, args.max_state_bytes)
     files = report.files

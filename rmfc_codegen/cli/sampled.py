@@ -9,18 +9,24 @@ import time
 from rmfc_codegen.cli.common import (
     add_controller_arguments,
     add_force_argument,
+    add_plant_arguments,
     add_selection_arguments,
+    centred_arms,
     claim_output_dir,
     float_argument,
     load_arm_argument,
 )
 from rmfc_codegen.experiments import presets, runner, writer
 from rmfc_codegen.experiments.experiment import (
+    DEFAULT_DISCRETISATION,
     DISCRETISATIONS,
     PLANT_ENGINES,
+    PLANT_SOLVERS,
     SAMPLED_CONTROLLERS,
     check_experiment,
 )
+
+DEFAULT_CONTROLLER = "casadi"  # `rmfc sampled --controller`: the step in CasADi's VM
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -37,20 +43,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=float_argument, default=presets.DEFAULT_HORIZON,
                    help="simulated time in s (default 20)")
     p.add_argument("--controller", choices=SAMPLED_CONTROLLERS, default=None,
-                   help="exported C step or the step in CasADi (default casadi; exported "
-                        "with --discretisation explicit: the exported C runs the explicit "
-                        "step until it adopts the implicit one)")
+                   help="exported C step or the same step in CasADi (default casadi; "
+                        "exported: the package of `rmfc export-c`, compiled for this machine)")
     p.add_argument("--discretisation", choices=DISCRETISATIONS, default=None,
                    help="the robust term per sample: implicit (backward Euler, default) or "
-                        "explicit (default with --controller exported: the C's own step); "
-                        "docs/discrete-rmfc.md")
-    p.add_argument("--plant", metavar="ARM",
-                   help="the arm being controlled (file or shipped name; default: the "
-                        "paper's real arm for paper_2link_nominal, else ARM itself)")
-    p.add_argument("--payload", type=float_argument, default=0.0, metavar="KG",
-                   help="point mass at the plant's last link, kg (default 0)")
-    p.add_argument("--mass-scale", type=float_argument, default=1.0,
-                   help="every plant link's mass and inertia times this (default 1)")
+                        "explicit, in either controller; docs/discrete-rmfc.md")
+    add_plant_arguments(p)
     p.add_argument("--effort", type=float_argument, nargs="+", metavar="LIMIT",
                    help="per-joint torque limits (N m or N) tau is clamped to (default: the "
                         "plant arm's effort fields where every joint has one)")
@@ -66,6 +64,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                        help=f"plant joint {name} {'friction ' if name != 'armature' else ''}"
                             f"per joint, {unit} (default 0)")
     add_controller_arguments(p)
+    p.add_argument("--plant-solver", choices=PLANT_SOLVERS, default=None,
+                   help="the derive plant between samples: rk4 (8 fixed steps a period; with "
+                        "--controller exported the whole loop runs in C) or cvodes (default: "
+                        "rk4 for the exported controller without Coulomb friction, else "
+                        "cvodes)")
     p.add_argument("--plant-engine", choices=PLANT_ENGINES, default="derive",
                    help="derive: the plant is derive's model by CVODES (default); pinocchio: "
                         "Pinocchio's forward dynamics of the plant's URDF (pip install "
@@ -80,15 +83,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def resolve_discretisation(controller: str | None,
                            discretisation: str | None) -> tuple[str, str]:
-    """(controller, discretisation) with the defaults filled in: implicit on the CasADi
-    controller, unless the exported controller or the explicit step is asked for (then
-    both: the exported C runs the explicit step only); both given stay as given
-    (`check_experiment` refuses exported + implicit)."""
-    if controller is None:
-        controller = "exported" if discretisation == "explicit" else "casadi"
-    if discretisation is None:
-        discretisation = "explicit" if controller == "exported" else "implicit"
-    return controller, discretisation
+    """(controller, discretisation) with the defaults filled in: the CasADi controller
+    (`DEFAULT_CONTROLLER`) and the implicit step (`DEFAULT_DISCRETISATION`), the same in
+    the exported C and in CasADi (issue 11)."""
+    return (DEFAULT_CONTROLLER if controller is None else controller,
+            DEFAULT_DISCRETISATION if discretisation is None else discretisation)
 
 
 def sampled_command(args: argparse.Namespace) -> int:
@@ -98,6 +97,7 @@ def sampled_command(args: argparse.Namespace) -> int:
                                                               args=args)[1]
     args.controller, args.discretisation = resolve_discretisation(args.controller,
                                                                   args.discretisation)
+    arm, plant, zeros = centred_arms(arm, presets.default_plant(arm) if plant is None else plant)
     experiment = check_experiment(presets.sampled_experiment(
         arm, horizon=args.horizon, sample_time=args.sample_time, controller=args.controller,
         precision=args.precision, rule_base=args.rule_base, theta0=args.theta0,
@@ -106,7 +106,8 @@ def sampled_command(args: argparse.Namespace) -> int:
         discretisation=args.discretisation, effort=args.effort,
         effort_clamp=not args.no_effort_clamp, quantisation=args.quantisation,
         delay=args.delay, viscous=args.viscous, coulomb=args.coulomb,
-        armature=args.armature))
+        armature=args.armature, vartheta_leak=args.vartheta_leak, omega_min=args.omega_min,
+        plant_solver=args.plant_solver))
     claim = None
     if args.out:
         claim = claim_output_dir(args.out, "sampled", writer.planned_files(
@@ -120,7 +121,7 @@ def sampled_command(args: argparse.Namespace) -> int:
     print(writer.format_sampled(result.summary, label))
     if claim is not None:
         meta = {**presets.describe(experiment), "seconds": round(time.perf_counter() - start, 3),
-                "config": repr(experiment.config)}
+                "config": repr(experiment.config), "joint_zeros": list(zeros)}
         claim.commit(writer.write_results(claim.path, [result], meta, csv=True))
         print(f"written to {claim.path.resolve()}")
     return 0

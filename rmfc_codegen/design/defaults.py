@@ -9,6 +9,9 @@ The arm's model plays the paper's *nominal* model (Remark 4 allows the designer 
    f_i, and the disturbance of eq. 32's kind scaled to the arm's computed torque.
 3. The integration step (`default_step`) and a random theta0 over the box
    (`random_theta0_in_box`).
+4. Where the reference swings (`design_centres`): the middle of a joint's range where 0 is
+   too close to a limit (`reference.reference_centres`), and away from a configuration in
+   which two joints move the arm alike (COUPLING_LIMIT).
 `design_numbers` gives the numbers behind the paper arm's own open-parameter defaults.
 Firing strengths are evaluated by the production implementation (`fuzzy.firing_values`).
 """
@@ -37,11 +40,13 @@ from rmfc_codegen.config import (
     validate_config,
 )
 from rmfc_codegen.design.reference import (
+    LIMIT_MARGIN,
     PATH_HORIZON,
     ReferencePath,
     check_reference,
     default_reference,
     joint_ranges,
+    reference_centres,
     reference_path,
 )
 from rmfc_codegen.errors import ArmSetupError
@@ -66,6 +71,15 @@ DISTURBANCE_FRACTION = (0.04, 0.02, 0.01)  # of max |tau*_i|: own sin(qd_i), oth
 STEP_BUDGET = 0.026
 STEP_CHOICES = (5e-4, 2.5e-4, 2e-4, 1.25e-4, 1e-4, 5e-5, 2.5e-5, 1e-5)  # all divide 1 ms
 MAX_GRID_INPUTS = 6  # full grid allowed up to n = 3 (2n = 6 inputs)
+# The largest correlation |G_ij| / sqrt(G_ii G_jj) of the design model's G = H^-1 the default
+# reference may pass through (`design_centres`). Near 1 two joints drive nearly the same
+# motion (Panda joints 1 and 3 when joint 2 is at 0: their axes align) and the per-joint
+# controllers fight over the light mode between them. Measured at 1 kHz with the implicit
+# step, a 1 kg payload and the per-joint rules: UR3/5/10 0.86-0.92 along their default
+# references (10-20 s RMS < 0.004 rad); Panda 0.987 (joints 1 and 3: 0.058 and 0.035 rad,
+# torque at the limit), 0.91 with joint 2 swinging about -1.1 rad (every joint < 0.02 rad).
+COUPLING_LIMIT = 0.95
+COUPLING_STEP = 0.05  # s between the reference samples `design_centres` looks at
 
 
 # --- labels --------------------------------------------------------------------------------
@@ -285,6 +299,60 @@ def paper_arm_config(rule_base: str = "per-joint", labels: int = DEFAULT_LABELS
                               reference=paper.reference, noise=paper.noise,
                               disturbance=paper.disturbance, label_set=label_set)
     return config
+
+
+def path_coupling(dynamics: Any, ranges: Sequence[tuple[float, float]],
+                  centres: Sequence[float], step: float = COUPLING_STEP) -> float:
+    """The largest correlation |G_ij| / sqrt(G_ii G_jj), i != j, of G = H^-1 of `dynamics`
+    along the default reference swinging about `centres` (every `step` s over PATH_HORIZON)."""
+    c = np.asarray(centres, dtype=float)
+    shifted = [(lo - ci, hi - ci) for (lo, hi), ci in zip(ranges, c, strict=True)]
+    path = reference_path(default_reference(shifted, dynamics.arm.joint_types), PATH_HORIZON,
+                          step)
+    worst = 0.0
+    for q in path.qM:
+        g = np.linalg.inv(np.asarray(dynamics.mass_matrix(q + c), dtype=float))
+        d = np.sqrt(np.diag(g))
+        corr = np.abs(g) / np.outer(d, d)
+        np.fill_diagonal(corr, 0.0)
+        worst = max(worst, float(corr.max()))
+    return worst
+
+
+def _edge_centres(lo: float, hi: float, peak: float) -> tuple[float, ...]:
+    """The centres furthest from 0 on either side at which a swing reaching `peak` from its
+    centre (transient included) keeps LIMIT_MARGIN of the distance to the nearer limit."""
+    reach = peak / LIMIT_MARGIN
+    return (lo + reach, hi - reach) if lo + reach < hi - reach else ()
+
+
+def design_centres(dynamics: Any, ranges: Sequence[tuple[float, float]]
+                   ) -> tuple[float, ...]:
+    """Per joint, the point the default reference swings about: `reference_centres` (the
+    middle of a range that keeps 0 too close to a limit), then, while the path's
+    `path_coupling` exceeds COUPLING_LIMIT, the one move of a joint still centred at 0 to
+    an edge centre (`_edge_centres`) that lowers it most (none when no move lowers it).
+    Apply with `derive.arm.shift_joint_zeros`."""
+    types = dynamics.arm.joint_types
+    centres = list(reference_centres(ranges, types))
+    # each joint's default swing about its centre (a range as wide, centred: nothing capped)
+    wide = [(-(hi - lo) / 2, (hi - lo) / 2) for lo, hi in ranges]
+    peaks = np.abs(reference_path(default_reference(wide, types)).qM).max(axis=0)
+    worst = path_coupling(dynamics, ranges, centres)
+    while worst > COUPLING_LIMIT:
+        best = None
+        for j, (lo, hi) in enumerate(ranges):
+            if centres[j] != 0.0:
+                continue
+            for c in _edge_centres(lo, hi, float(peaks[j])):
+                trial = [*centres[:j], c, *centres[j + 1:]]
+                value = path_coupling(dynamics, ranges, trial)
+                if best is None or value < best[0]:
+                    best = (value, trial)
+        if best is None or best[0] >= worst:
+            break
+        worst, centres = best
+    return tuple(float(c) for c in centres)
 
 
 def random_theta0_in_box(config: RMFCConfig, seed: int) -> np.ndarray:

@@ -6,6 +6,14 @@ so that the steady-state excursion of q_M is REFERENCE_FRACTION of the joint's h
 (at most MAX_EXCURSION rad for a revolute joint, MAX_STROKE m for a prismatic one). A small
 TOML file overrides any field (`read_reference_file`). `reference_path` samples it for the
 defaults of `design.defaults`.
+
+Centre. v has no constant term (eq. 3), so q_M swings about 0. A joint whose range keeps 0
+too close to a limit for that swing (Panda joint 4, [-3.07, -0.07]; joint 6, [-0.02,
+3.75]) gets a centre c_i, the middle of its range (`reference_centres`); the arm is then
+designed and run with that joint measured from c_i (`derive.arm.shift_joint_zeros`:
+q'_i = q_i - c_i, exact), so the same reference model swings about the middle of the range.
+Measuring q from c_i is the offset of the reference written into the joint's coordinate,
+which also centres the fuzzy labels (eq. 4) on the swing.
 """
 
 from __future__ import annotations
@@ -71,6 +79,26 @@ def arm_ranges(arm: Any) -> tuple[tuple[float, float], ...]:
 # --- reference model -----------------------------------------------------------------------
 
 
+def wanted_excursion(lo: float, hi: float, kind: str) -> float:
+    """The steady-state excursion of q_M the default reference wants for a joint of range
+    [lo, hi]: REFERENCE_FRACTION of the half range, at most MAX_EXCURSION (revolute) or
+    MAX_STROKE (prismatic)."""
+    cap = MAX_EXCURSION if kind == "revolute" else MAX_STROKE
+    return min(REFERENCE_FRACTION * (hi - lo) / 2, cap)
+
+
+def reference_centres(ranges: Sequence[tuple[float, float]], joint_types: Sequence[str]
+                      ) -> tuple[float, ...]:
+    """Per joint, the point the default reference swings about (module docstring): 0 when a
+    swing of `wanted_excursion` about 0 keeps LIMIT_MARGIN of the distance from 0 to either
+    limit, else the middle of the range (where the same swing keeps the most margin)."""
+    out = []
+    for (lo, hi), kind in zip(ranges, joint_types, strict=True):
+        room = LIMIT_MARGIN * min(-lo, hi) if lo < 0 < hi else 0.0
+        out.append(0.0 if room >= wanted_excursion(lo, hi, kind) else 0.5 * (lo + hi))
+    return tuple(out)
+
+
 def steady_gain(l1: float, l2: float, w: float) -> float:
     """|q_M / v| of qdd = l1 q + l2 qd + v at frequency w (steady state)."""
     return 1.0 / math.hypot(-l1 - w * w, l2 * w)
@@ -84,16 +112,16 @@ def default_reference(
     MAX_EXCURSION rad, or MAX_STROKE m for a prismatic joint), about 0; start at rest at 0.
 
     v has no constant term (spec Section 2), so q_M swings about 0: a joint whose range does
-    not contain 0 gets the largest excursion that fits, and `check_reference` says so."""
+    not contain 0 gets the largest excursion that fits, and `check_reference` says so; give
+    such a joint the centre of `reference_centres` (module docstring) first."""
     n = len(ranges)
     l1, l2 = -W0 * W0, -2.0 * ZETA * W0
     amp, freq, phase = [], [], []
     for i, ((lo, hi), kind) in enumerate(zip(ranges, joint_types, strict=True)):
         w = FREQUENCIES[i % len(FREQUENCIES)]
-        excursion = REFERENCE_FRACTION * (hi - lo) / 2
+        excursion = wanted_excursion(lo, hi, kind)
         if lo < 0 < hi:  # keep the swing about 0 inside the range
             excursion = min(excursion, LIMIT_MARGIN * -lo, LIMIT_MARGIN * hi)
-        excursion = min(excursion, MAX_EXCURSION if kind == "revolute" else MAX_STROKE)
         amp.append(excursion / steady_gain(l1, l2, w))
         freq.append(w)
         phase.append(PHASES[i % len(PHASES)])
@@ -204,4 +232,5 @@ def check_reference(path: ReferencePath, ranges: Sequence[tuple[float, float]],
             raise ArmSetupError(
                 f"{source}: joint {i + 1}'s reference q_M sweeps [{low:.4g}, {high:.4g}], "
                 f"outside its range [{lo:.4g}, {hi:.4g}]: lower reference.amplitude[{i}] "
-                "or change q0 (q_M swings about 0)")
+                "or change q0 (q_M swings about 0; `reference_centres` gives the joint a "
+                "centre)")

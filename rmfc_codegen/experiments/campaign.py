@@ -1,48 +1,55 @@
 """A campaign: many runs of one base configuration over swept or sampled axes, as plain data.
 
-A spec (TOML, `load_spec`) has three tables:
-
-    [campaign]  name; sampling = "grid" (every combination of the axes' levels, the first
-                axis slowest) or "lhs" / "uniform" (`samples` runs drawn with `seed`: a
-                seeded Latin hypercube, or independent uniform draws)
-    [base]      every parameter of a run (PARAMETERS); what no axis sets
-    [axes]      parameter = [levels ...]        a list, swept (grid) or drawn from (random)
-                parameter = { range = [a, b] }  the integers a, a+1, ..., b-1
-                parameter = { low = x, high = y } a continuous range (lhs / uniform only)
-
+The spec, its parameters and axes are `experiments.campaign_spec` (re-exported here).
 `build_runs` turns a spec into `Run`s in the spec's order, each an `Experiment` validated by
 `check_experiment` before anything runs; every message names the field and the bound
 (`CampaignError`). A run's key is the sha256 of the canonical JSON of its parameters, the
 design model and the plant (`derive.arm_to_mapping`) and the package version: the same spec
 gives the same keys, and a finished key is never run again (`campaign_engine`).
 
+A sampled run's devices (`experiment.Sampled`): the controller and the robust term's
+discretisation (default the CasADi controller with the implicit step, as `rmfc sampled`),
+viscous and Coulomb friction and armature (the same value on every joint), an effort limit
+`effort_factor` x the largest torque the design model needs along the reference path
+(`reference_torque`; None: the plant arm's own effort fields, where every joint has one),
+encoder counts per revolution and a delay in samples.
+
 A row (`ROW_FIELDS`, `metric_fields`, `flatten_summary`) is the run's parameters, its status,
 every metric of its summary (`experiments.metrics`) per window and joint, the total variation
-of tau per joint, the wall time, and where its trajectory is stored if kept. Nothing here
-imports Dask or pyarrow.
+of tau per joint, the effort limit applied, the wall time, and where its trajectory is stored
+if kept. Nothing here imports Dask or pyarrow.
 """
 
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
-import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 
 import derive
 import rmfc_codegen
-from rmfc_codegen import export
-from rmfc_codegen.config import RULE_BASES, Noise, paper_config
+from rmfc_codegen import design, export
+from rmfc_codegen.config import Noise, paper_config
 from rmfc_codegen.errors import ArmSetupError, CampaignError, ExperimentError
 from rmfc_codegen.experiments import presets
+from rmfc_codegen.experiments.campaign_spec import (  # noqa: F401 - the spec's API, re-exported
+    CONTINUOUS_ONLY,
+    LOOPS,
+    MAX_RUNS,
+    PARAMETERS,
+    SAMPLED_ONLY,
+    SAMPLINGS,
+    Axis,
+    CampaignSpec,
+    check_value,
+    expand,
+    load_spec,
+    parse_spec,
+)
 from rmfc_codegen.experiments.experiment import (
-    THETA0_SOURCES,
     Continuous,
     Experiment,
     Sampled,
@@ -51,55 +58,6 @@ from rmfc_codegen.experiments.experiment import (
 from rmfc_codegen.experiments.metrics import WINDOWS
 from rmfc_codegen.experiments.perturb import perturbed_plant
 from rmfc_codegen.experiments.setup import load_arm_file, setup_for
-
-SAMPLINGS = ("grid", "lhs", "uniform")
-LOOPS = ("continuous", "sampled")
-MAX_RUNS = 1_000_000
-# parameter -> (kind, default, bound): kind "str", "bool", "int", "float", "choice:<a|b>".
-PARAMETERS: dict[str, tuple[str, object, str]] = {
-    "arm": ("str", "paper_2link", "a shipped arm name or an arm file"),
-    "model": ("str", None, "the design arm (default: the paper's nominal arm for paper_2link, "
-                           "else the arm itself)"),
-    "loop": ("choice", "continuous", "|".join(LOOPS)),
-    "seed": ("int", 0, "[0, 2**32)"),
-    "theta0": ("choice", "random", "|".join(THETA0_SOURCES)),
-    "noise": ("bool", False, "true or false"),
-    "noise_level": ("float", 1.0, "[0, 100]"),
-    "sample_rate": ("float", 1000.0, "[1, 1e6] Hz"),
-    "step": ("float", None, "(0, 0.01] s"),
-    "rule_base": ("choice", "per-joint", "|".join(RULE_BASES)),
-    "labels": ("int", 5, "[2, 25]"),
-    "horizon": ("float", presets.DEFAULT_HORIZON, "(0, 1e4] s"),
-    "offset": ("float", 0.0, "[-1, 1] rad or m"),
-    "payload": ("float", 0.0, "[0, 1] x the last link's mass"),
-    "mass_scale": ("float", 1.0, "[0.1, 10]"),
-}
-_RANGES = {"seed": (0, 2**32 - 1), "noise_level": (0.0, 100.0), "sample_rate": (1.0, 1e6),
-           "labels": (2, 25), "offset": (-1.0, 1.0), "payload": (0.0, 1.0),
-           "mass_scale": (0.1, 10.0)}
-
-
-@dataclass(frozen=True)
-class Axis:
-    """One swept parameter: discrete `levels`, or a continuous range [low, high]."""
-
-    name: str
-    levels: tuple | None = None
-    low: float | None = None
-    high: float | None = None
-
-
-@dataclass(frozen=True)
-class CampaignSpec:
-    """A validated spec (module docstring)."""
-
-    name: str
-    sampling: str
-    samples: int | None
-    seed: int
-    base: Mapping[str, object]
-    axes: tuple[Axis, ...]
-    source: str = "<mapping>"
 
 
 @dataclass(frozen=True)
@@ -112,175 +70,13 @@ class Run:
     experiment: Experiment
 
 
-def check_value(name: str, value: object, where: str) -> object:
-    """`value` of parameter `name` checked against its kind and bound; returned normalised."""
-    kind, _, bound = PARAMETERS[name]
-    bad = CampaignError(f"{where}: {value!r} must be {bound}")
-    if value is None and PARAMETERS[name][1] is None:
-        return None
-    if kind == "str":
-        if not isinstance(value, str) or not value:
-            raise bad
-        return value
-    if kind == "choice":
-        if value not in bound.split("|"):
-            raise CampaignError(f"{where}: {value!r} must be one of {', '.join(bound.split('|'))}")
-        return value
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise bad
-        return value
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise bad
-    if kind == "int" and not (isinstance(value, int) or float(value).is_integer()):
-        raise CampaignError(f"{where}: {value!r} must be an integer in {bound}")
-    if not math.isfinite(value):
-        raise bad
-    value = int(value) if kind == "int" else float(value)
-    lo_hi = _RANGES.get(name)
-    if lo_hi is not None and not lo_hi[0] <= value <= lo_hi[1]:
-        raise bad
-    if name in ("horizon", "step") and not (value > 0 and value <= (1e4 if name == "horizon"
-                                                                    else 0.01)):
-        raise bad
-    return value
-
-
-def _table(data: Mapping, key: str, source: str) -> dict:
-    got = data.get(key, {})
-    if not isinstance(got, Mapping):
-        raise CampaignError(f"{source}: [{key}] must be a table, got {got!r}")
-    return dict(got)
-
-
-def _refuse_unknown(table: Mapping, known: object, where: str) -> None:
-    unknown = [k for k in table if k not in known]
-    if unknown:
-        raise CampaignError(f"{where}.{unknown[0]}: unknown field; known: {', '.join(known)}")
-
-
-def _parse_axis(name: str, value: object, sampling: str) -> Axis:
-    where = f"axes.{name}"
-    if name not in PARAMETERS or name == "model":
-        raise CampaignError(f"{where}: not a parameter that can be swept; known: "
-                            f"{', '.join(k for k in PARAMETERS if k != 'model')}")
-    if isinstance(value, list):
-        if not value:
-            raise CampaignError(f"{where}: an empty list of levels; give at least one")
-        levels = tuple(check_value(name, v, f"{where}[{i}]") for i, v in enumerate(value))
-        if len(set(levels)) != len(levels):
-            raise CampaignError(f"{where}: repeated levels {list(value)!r}; each at most once")
-        return Axis(name, levels=levels)
-    if not isinstance(value, Mapping):
-        raise CampaignError(f"{where}: must be a list of levels, {{ range = [a, b] }} or "
-                            f"{{ low = x, high = y }}, got {value!r}")
-    if set(value) == {"range"}:
-        r = value["range"]
-        if PARAMETERS[name][0] != "int" or not (isinstance(r, list) and len(r) == 2):
-            raise CampaignError(f"{where}.range: [a, b] of integers, for an integer parameter "
-                                "(seed, labels) only")
-        a, b = (check_value(name, v, f"{where}.range") for v in r)
-        if not a < b or b - a > MAX_RUNS:
-            raise CampaignError(f"{where}.range: [{a}, {b}] must have a < b <= a + {MAX_RUNS}")
-        return Axis(name, levels=tuple(range(a, b)))
-    if set(value) == {"low", "high"}:
-        if PARAMETERS[name][0] != "float":
-            raise CampaignError(f"{where}: {{ low, high }} is for a real parameter; give a list")
-        if sampling == "grid":
-            raise CampaignError(f"{where}: a {{ low, high }} range needs campaign.sampling = "
-                                "'lhs' or 'uniform'; give a list of levels for a grid")
-        low = check_value(name, value["low"], f"{where}.low")
-        high = check_value(name, value["high"], f"{where}.high")
-        if not low < high:
-            raise CampaignError(f"{where}: low {low} must be < high {high}")
-        return Axis(name, low=low, high=high)
-    raise CampaignError(f"{where}: a table must be {{ range = [a, b] }} or "
-                        f"{{ low = x, high = y }}, got keys {sorted(value)}")
-
-
-def parse_spec(data: Mapping, source: str = "<mapping>") -> CampaignSpec:
-    """Validate a spec mapping (what tomllib returns): one message naming the field."""
-    _refuse_unknown(data, ("campaign", "base", "axes"), source)
-    head = _table(data, "campaign", source)
-    _refuse_unknown(head, ("name", "sampling", "samples", "seed"), "campaign")
-    name = head.get("name", Path(source).stem)
-    if not isinstance(name, str) or not name:
-        raise CampaignError(f"campaign.name: {name!r} must be a non-empty string")
-    sampling = head.get("sampling", "grid")
-    if sampling not in SAMPLINGS:
-        raise CampaignError(f"campaign.sampling: {sampling!r} must be one of "
-                            f"{', '.join(SAMPLINGS)}")
-    samples = head.get("samples")
-    if sampling == "grid":
-        if samples is not None:
-            raise CampaignError("campaign.samples: only for sampling = 'lhs' or 'uniform'")
-    elif (isinstance(samples, bool) or not isinstance(samples, int)
-          or not 1 <= samples <= MAX_RUNS):
-        raise CampaignError(f"campaign.samples: {samples!r} must be an integer in "
-                            f"[1, {MAX_RUNS}] for sampling = {sampling!r}")
-    seed = check_value("seed", head.get("seed", 0), "campaign.seed")
-    base_in = _table(data, "base", source)
-    _refuse_unknown(base_in, PARAMETERS, "base")
-    base = {k: check_value(k, base_in.get(k, d), f"base.{k}")
-            for k, (_, d, _) in PARAMETERS.items()}
-    axes = tuple(_parse_axis(k, v, sampling) for k, v in _table(data, "axes", source).items())
-    if sampling == "grid":
-        total = math.prod(len(a.levels) for a in axes)
-        if total > MAX_RUNS:
-            raise CampaignError(f"axes: the grid has {total:,} runs, at most {MAX_RUNS:,}")
-    return CampaignSpec(name, sampling, samples, seed, base, axes, source)
-
-
-def load_spec(path: str | Path) -> CampaignSpec:
-    """Read and validate a spec file."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise CampaignError(f"{path}: cannot read the spec ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(f"{path}: not valid TOML ({exc})") from None
-    return parse_spec(data, str(path))
-
-
-def _draws(spec: CampaignSpec) -> np.ndarray:
-    """(samples, axes) numbers in [0, 1): a seeded Latin hypercube or uniform draws."""
-    rng = np.random.default_rng(spec.seed)
-    n, d = spec.samples, len(spec.axes)
-    if spec.sampling == "uniform":
-        return rng.random((n, d))
-    strata = np.stack([rng.permutation(n) for _ in range(d)], axis=1) if d else np.zeros((n, 0))
-    return (strata + rng.random((n, d))) / n
-
-
-def expand(spec: CampaignSpec) -> list[dict]:
-    """Every run's parameters, in the spec's order (grid: first axis slowest)."""
-    if spec.sampling == "grid":
-        combos = itertools.product(*(a.levels for a in spec.axes))
-        return [{**spec.base, **{a.name: v for a, v in zip(spec.axes, combo, strict=True)}}
-                for combo in combos]
-    out = []
-    for row in _draws(spec):
-        params = dict(spec.base)
-        for axis, u in zip(spec.axes, row, strict=True):
-            if axis.levels is not None:
-                params[axis.name] = axis.levels[min(int(u * len(axis.levels)),
-                                                    len(axis.levels) - 1)]
-            else:
-                params[axis.name] = float(axis.low + u * (axis.high - axis.low))
-        out.append(params)
-    return out
-
-
 def normalised(params: Mapping[str, object]) -> dict:
     """The parameters with those that do not apply to the run's loop set to None (a
-    continuous run has no sample rate, a sampled run no RK4 step), so equal runs have equal
-    parameters and one key."""
+    continuous run has no sample rate nor devices, a sampled run no RK4 step; no noise level
+    without noise), so equal runs have equal parameters and one key."""
     p = dict(params)
-    if p["loop"] == "continuous":
-        p["sample_rate"] = None
-    else:
-        p["step"] = None
+    for k in (SAMPLED_ONLY if p["loop"] == "continuous" else CONTINUOUS_ONLY):
+        p[k] = None
     if not p["noise"]:
         p["noise_level"] = None
     return p
@@ -313,6 +109,8 @@ class _Designs:
     def __init__(self) -> None:
         self.arms: dict[str, tuple[object, object]] = {}
         self.configs: dict[tuple, tuple[object, float]] = {}
+        self.torques: dict[tuple, np.ndarray] = {}
+        self.plants: dict[tuple, object] = {}
 
     def arm(self, spec: str, where: str) -> tuple[object, object]:
         if spec not in self.arms:
@@ -343,6 +141,46 @@ class _Designs:
                 self.configs[key] = (s.config, s.step)
         return self.configs[key]
 
+    def plant(self, arm: str, payload: float, mass_scale: float) -> object:
+        """The perturbed plant (`perturb.perturbed_plant`), once per campaign."""
+        key = (arm, payload, mass_scale)
+        if key not in self.plants:
+            self.plants[key] = perturbed_plant(self.arm(arm, "arm")[0], payload=payload,
+                                               mass_scale=mass_scale)
+        return self.plants[key]
+
+    def torque(self, model: str, config: object) -> np.ndarray:
+        """`reference_torque` of the design arm `model` under `config`, once per campaign."""
+        key = (model, repr(config.reference))
+        if key not in self.torques:
+            self.torques[key] = reference_torque(self.arm(model, "model")[0], config)
+        return self.torques[key]
+
+
+def reference_torque(model: object, config: object) -> np.ndarray:
+    """max_t |tau*_i(t)| per joint: the computed torque tau* = H(q_M) qdd_M + C qd_M + g(q_M)
+    of the design model (never the plant) along the reference path of eq. 3 over
+    `design.PATH_HORIZON` s (`design.path_facts`, no disturbance). The unit of
+    `effort_factor`: gravity alone would be zero on a joint whose axis is vertical (a UR5's
+    base), the computed torque is not on any joint the reference moves."""
+    path = design.reference_path(config.reference)
+    return np.abs(design.path_facts(derive.derive_dynamics(model), path).tau).max(axis=0)
+
+
+def sampled_loop_of(p: Mapping[str, object], n: int, effort: np.ndarray | None) -> Sampled:
+    """The `Sampled` loop of one run's parameters: rate, controller, discretisation, joint
+    terms on every joint (None where 0, so a frictionless run is the plain loop), effort
+    limits (absolute, from `effort_factor`) and the sensors."""
+    def every_joint(name: str) -> tuple[float, ...] | None:
+        return (float(p[name]),) * n if p[name] else None
+
+    return Sampled(sample_time=1.0 / p["sample_rate"], controller=p["controller"],
+                   discretisation=p["discretisation"],
+                   effort=None if effort is None else tuple(float(v) for v in effort),
+                   effort_clamp=p["effort_clamp"], quantisation=p["quantisation"],
+                   delay=p["delay"], viscous=every_joint("viscous"),
+                   coulomb=every_joint("coulomb"), armature=every_joint("armature"))
+
 
 def experiment_for(params: Mapping[str, object], designs: _Designs) -> Experiment:
     """The Experiment of one run's parameters (not yet checked)."""
@@ -357,9 +195,10 @@ def experiment_for(params: Mapping[str, object], designs: _Designs) -> Experimen
     config, default_step = designs.config(model_name, p["rule_base"], p["labels"])
     noise, level = config.noise, (p["noise_level"] if p["noise"] else 1.0)
     if p["loop"] == "sampled":
-        ts = 1.0 / p["sample_rate"]
-        loop: Continuous | Sampled = Sampled(sample_time=ts)
-        noise = replace(noise, period=ts)
+        effort = (None if p["effort_factor"] is None
+                  else p["effort_factor"] * designs.torque(model_name, config))
+        loop: Continuous | Sampled = sampled_loop_of(p, config.n, effort)
+        noise = replace(noise, period=loop.sample_time)
     else:
         loop = Continuous(step=p["step"] or default_step)
     config = replace(config, noise=replace(noise, enabled=p["noise"], seed=p["seed"],
@@ -367,8 +206,7 @@ def experiment_for(params: Mapping[str, object], designs: _Designs) -> Experimen
     theta = "-".join(f"{k}={p[k]}" for k in ("seed", "theta0"))
     return Experiment(
         name=f"{p['arm']}-{p['loop']}-{theta}",
-        model=model, plant=perturbed_plant(plant, payload=p["payload"],
-                                           mass_scale=p["mass_scale"]),
+        model=model, plant=designs.plant(p["arm"], p["payload"], p["mass_scale"]),
         config=config, theta0=p["theta0"], loop=loop, horizon=p["horizon"], seed=p["seed"],
         offset=p["offset"])
 
@@ -414,15 +252,26 @@ def _window(name: str) -> str:
     return name.replace("-", "_")
 
 
+LIMIT_USE = {"effort": "float", "velocity": "float", "range": "float", "range_margin": "float",
+             "in_range": "bool"}
+
+
 def metric_fields(joints: int) -> dict[str, str]:
-    """Every metric column of a campaign whose arms have at most `joints` joints."""
+    """Every metric column of a campaign whose arms have at most `joints` joints: the
+    continuous and the sampled summary's (`experiments.metrics`), per window and joint."""
     out: dict[str, str] = {}
     per_joint = [f"{k}_{_window(w)}" for k in ("rms", "max_abs") for w in WINDOWS]
-    per_joint += ["max_tau", "tau_tv", "min_ghat", "max_abs_error", "rms_second_half"]
+    per_joint += ["max_tau", "tau_tv", "min_ghat", "max_abs_error", "rms_second_half",
+                  "tau_tv_per_s", "saturation_fraction", "effort_limit"]
     for name in per_joint:
         for j in range(1, joints + 1):
             out[f"{name}_j{j}"] = "float"
+    for name, kind in LIMIT_USE.items():  # metrics.limit_use: of the plant arm's limits
+        for j in range(1, joints + 1):
+            out[f"limit_use_{name}_j{j}"] = kind
     out.update({"theta_in_box": "bool", "finite": "bool", "failed_steps": "int"})
+    out.update({f"lyapunov_at_window_end_{_window(w)}": "float" for w in WINDOWS})
+    out["lyapunov_max_increase"] = "float"
     return out
 
 
@@ -432,24 +281,41 @@ def columns(runs: list[Run]) -> dict[str, str]:
     return {**ROW_FIELDS, **PARAM_KINDS, **metric_fields(joints), **TAIL_FIELDS}
 
 
-def flatten_summary(summary: Mapping[str, object], tau: np.ndarray | None = None) -> dict:
+def _scalar(v: object) -> object:
+    """A summary number as a column value: bool and None kept, other numbers as float."""
+    return v if v is None or isinstance(v, bool) else float(v)
+
+
+# summary keys that are no metric: the name, and the part of each window the run covers
+# (it follows from the horizon, a parameter)
+NOT_FLATTENED = ("scenario", "window_bounds")
+
+
+def flatten_summary(summary: Mapping[str, object], tau: np.ndarray | None = None,
+                    effort: np.ndarray | None = None) -> dict:
     """The summary.json object as columns of `metric_fields` (None where a window is not
-    reached), plus tau's total variation per joint from the trajectory's tau."""
+    reached), plus tau's total variation per joint from the trajectory's tau and the effort
+    limit tau was clamped to; without a limit there is no saturation fraction (None)."""
     out: dict[str, object] = {}
     for key, value in summary.items():
-        if key == "scenario":
+        if key in NOT_FLATTENED or (key == "saturation_fraction" and effort is None):
             continue
-        if isinstance(value, Mapping):  # per window: {"0-2": [per joint] or None}
-            for window, per_joint in value.items():
-                if per_joint is not None:
-                    for j, v in enumerate(per_joint, 1):
-                        out[f"{key}_{_window(window)}_j{j}"] = float(v)
+        if isinstance(value, Mapping):  # per window (or limit): [per joint], a number, None
+            for window, per_window in value.items():
+                if isinstance(per_window, list | tuple):
+                    for j, v in enumerate(per_window, 1):
+                        out[f"{key}_{_window(window)}_j{j}"] = _scalar(v)
+                elif per_window is not None:
+                    out[f"{key}_{_window(window)}"] = _scalar(per_window)
         elif isinstance(value, list | tuple):
             for j, v in enumerate(value, 1):
-                out[f"{key}_j{j}"] = float(v)
+                out[f"{key}_j{j}"] = _scalar(v)
         else:
             out[key] = value
     if tau is not None:
         for j, v in enumerate(np.abs(np.diff(np.asarray(tau), axis=0)).sum(axis=0), 1):
             out[f"tau_tv_j{j}"] = float(v)
+    if effort is not None:
+        for j, v in enumerate(np.asarray(effort, dtype=float), 1):
+            out[f"effort_limit_j{j}"] = float(v)
     return out

@@ -1,19 +1,23 @@
 """Running a campaign on Dask: one task per run, one Parquet row per finished run, resumable.
 
 - Engine: `dask.distributed`. By default a `LocalCluster` of one single-threaded worker
-  process per core, started and stopped here; with `scheduler` the same tasks go to an
-  existing cluster (its workers need this package installed). Each task is `execute(run)`:
-  the one runner (`runner.run`) on the run's Experiment, its summary flattened into a row.
+  process per core (BLAS, OpenMP and numba pools of one thread: `WORKER_ENV`), started and
+  stopped here; with `scheduler` the same tasks go to an existing cluster (its workers need
+  this package installed). Each task is `execute(run)`: the one runner (`runner.run`) on the
+  run's Experiment, its summary flattened into a row.
 - Compiled model: the runner finds the generated C in the content-addressed compile cache
-  (`$RMFC_CACHE_DIR/build`, shared by the workers of one machine; a worker of a cluster
-  without a shared file system builds it into its own cache once, keyed by the same hash)
-  and imports it once per process (`compile._LOADED`). `_PREPARED` is the worker-level memo
-  of which models this worker has run: a row says whether its run was the first of its model
-  on its worker (`cold`), so the campaign shows the build happening once per worker.
+  (`$RMFC_CACHE_DIR/build`, shared by the workers of one machine) and imports it once per
+  process (`compile._LOADED`). For an existing cluster, whose workers may not share this
+  disk, the client first sends the derived models and compiled libraries the runs need
+  (`campaign_ship`: a worker plugin, installed under the same hash where missing, checked
+  by its sha256); a worker whose key differs (another CPU) builds its own. `_PREPARED` is the
+  worker-level memo of which models this worker has run: a row says whether its run was the
+  first of its model on its worker (`cold`).
 - Rows: `DIR/rows/<key>.parquet`, one small file per finished run, written to a temporary
   name and renamed as soon as the run finishes (readable at any moment with
   `pyarrow.dataset`: `read_rows`); `DIR/results.parquet` is every row of the campaign in the
-  spec's order, combined at the end (also after Ctrl-C).
+  spec's order, combined at the end (also after Ctrl-C), reusing the previous combined file
+  for the rows that did not change (`combine`).
 - Nothing lost: a run whose key already has a row is skipped; a run that raises or ends
   non-finite gets a row with status "error"/"nonfinite" and its message, and the campaign
   goes on; a task whose worker dies is rescheduled by Dask on another worker (the nanny
@@ -36,19 +40,25 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401 - pa.compute
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 from distributed import Client, LocalCluster, WorkerPlugin, as_completed
 from tqdm import tqdm
 
 from rmfc_codegen.errors import CampaignError
-from rmfc_codegen.experiments import runner, writer
+from rmfc_codegen.experiments import campaign_ship, runner, writer
 from rmfc_codegen.experiments.campaign import Run, columns, flatten_summary, model_key
 
 ROWS, RESULTS, TRAJECTORIES = "rows", "results.parquet", "trajectories"
 _ARROW = {"str": pa.string(), "float": pa.float64(), "int": pa.int64(), "bool": pa.bool_()}
 _PREPARED: dict[str, float] = {}  # per worker process: model key -> seconds of its first run
 TRAJECTORY_KEYS = writer.TRAJECTORY_ARRAYS
+# Each local worker is one single-threaded process: BLAS, OpenMP and numba pools of one
+# thread, so two workers on two cores never oversubscribe them (Dask's nanny sets the first
+# three too; set here so the campaign does not depend on that default).
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              "NUMBA_NUM_THREADS": "1"}
 
 
 def schema(runs: list[Run]) -> pa.Schema:
@@ -76,8 +86,8 @@ def execute(run: Run, keep: bool = False) -> dict:
     else:
         _PREPARED.setdefault(mkey, time.perf_counter() - start)
         traj = result.trajectory
-        row.update(flatten_summary(result.summary, traj.tau), run_seconds=result.seconds,
-                   cpu_seconds=time.thread_time() - cpu)
+        row.update(flatten_summary(result.summary, traj.tau, getattr(traj, "effort", None)),
+                   run_seconds=result.seconds, cpu_seconds=time.thread_time() - cpu)
         ok = _finite(row)
         row.update(status="ok" if ok else "nonfinite",
                    error=None if ok else "non-finite values in the run's trajectory or metrics")
@@ -131,17 +141,32 @@ def finished_keys(out: Path, retry_errors: bool = False) -> set[str]:
 
 
 def combine(out: Path, runs: list[Run], sch: pa.Schema) -> pa.Table:
-    """DIR/results.parquet: the rows of `runs` on disk, in the spec's order (atomic)."""
+    """DIR/results.parquet: the rows of `runs` on disk, in the spec's order (atomic). The
+    previous results.parquet (same schema) is reused for every row whose file is older than
+    it, so resuming a finished campaign reads one file, not one per run; DIR/rows stays the
+    record (a row rewritten since, by --retry-errors, is read again)."""
     order = {r.key: r.index for r in runs}
-    table = read_rows(out, sch)
-    mine = [row for row in table.to_pylist() if row["key"] in order]
-    for row in mine:
-        row["index"] = order[row["key"]]
-    mine.sort(key=lambda row: row["index"])
-    result = pa.Table.from_pylist(mine, schema=sch)
+    files = {p.stem: p for p in (out / ROWS).glob("*.parquet") if p.stem in order}
+    previous, stamp = None, 0
+    if (out / RESULTS).is_file():
+        with contextlib.suppress(OSError, pa.ArrowException):
+            stamp = (out / RESULTS).stat().st_mtime_ns
+            table = pq.read_table(out / RESULTS)
+            previous = table if table.schema.equals(sch) else None
+    kept = set(previous["key"].to_pylist()) & set(files) if previous is not None else set()
+    fresh = [p for k, p in files.items() if k not in kept or p.stat().st_mtime_ns >= stamp]
+    parts = [pads.dataset(fresh, format="parquet", schema=sch).to_table()] if fresh else []
+    if previous is not None:
+        keep = kept - {p.stem for p in fresh}
+        parts.append(previous.filter(pa.compute.is_in(previous["key"],
+                                                      value_set=pa.array(sorted(keep),
+                                                                         pa.string()))))
+    table = pa.concat_tables(parts) if parts else sch.empty_table()
+    index = pa.array([order[k] for k in table["key"].to_pylist()], pa.int64())
+    table = table.set_column(sch.get_field_index("index"), "index", index).sort_by("index")
     with writer.atomic_path(out / RESULTS) as tmp:
-        pq.write_table(result, tmp)
-    return result
+        pq.write_table(table, tmp)
+    return table
 
 
 class IgnoreInterrupt(WorkerPlugin):
@@ -153,6 +178,11 @@ class IgnoreInterrupt(WorkerPlugin):
     def setup(self, worker: object) -> None:
         with contextlib.suppress(ValueError):  # not the worker's main thread: leave it
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def default_workers() -> int:
+    """Worker processes of the local cluster: one per core this process may use."""
+    return max(1, len(os.sched_getaffinity(0)))
 
 
 @contextlib.contextmanager
@@ -169,9 +199,10 @@ def cluster_client(scheduler: str | None = None, workers: int | None = None) -> 
         finally:
             client.close()
         return
-    n = workers or os.cpu_count() or 1
+    n = workers or default_workers()
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=":0", silence_logs=logging.ERROR)
+                           dashboard_address=":0", silence_logs=logging.ERROR,
+                           env=dict(WORKER_ENV))
     try:
         with Client(cluster) as client:
             client.register_plugin(IgnoreInterrupt())  # also on workers that replace others
@@ -183,7 +214,7 @@ def cluster_client(scheduler: str | None = None, workers: int | None = None) -> 
 @dataclass(frozen=True)
 class Outcome:
     """What a campaign did: runs in it, skipped (already on disk), run now, failed now,
-    wall seconds, and the combined table (DIR/results.parquet)."""
+    wall seconds, the combined table (DIR/results.parquet), cache entries shipped."""
 
     total: int
     skipped: int
@@ -191,6 +222,7 @@ class Outcome:
     failed: int
     seconds: float
     table: pa.Table
+    shipped: int = 0  # cache entries sent to the workers (`campaign_ship`)
 
 
 def _collect(client: Client, todo: list[Run], out: Path, sch: pa.Schema, keep: bool,
@@ -203,13 +235,13 @@ def _collect(client: Client, todo: list[Run], out: Path, sch: pa.Schema, keep: b
     bar = tqdm(total=len(todo), disable=not progress, file=sys.stderr, unit="run",
                dynamic_ncols=True)
     try:
-        for fut in as_completed(futures):
+        # results come with their futures, gathered in batches by as_completed's own thread
+        for fut, result in as_completed(futures, with_results=True, raise_errors=False):
             run = by_key[fut.key]
-            if fut.status == "finished":
-                row = fut.result()
+            if isinstance(result, dict):
+                row = result
             else:  # the task itself failed: its worker died more often than allowed
-                exc = fut.exception()
-                row = error_row(run, f"{type(exc).__name__}: {exc}")
+                row = error_row(run, f"{type(result).__name__}: {result}")
             arrays = row.pop("_trajectory", None)
             if arrays is not None:
                 row["trajectory"] = write_trajectory(out, run.key, arrays)
@@ -231,22 +263,27 @@ def run_campaign(runs: list[Run], out: str | Path, *, scheduler: str | None = No
                  workers: int | None = None, keep_trajectories: bool = False,
                  progress: bool = True, retry_errors: bool = False,
                  client: Client | None = None,
-                 on_row: Callable[[dict], None] | None = None) -> Outcome:
+                 on_row: Callable[[dict], None] | None = None,
+                 ship_models: bool | None = None) -> Outcome:
     """Run every run of `runs` that has no row in `out` yet (module docstring); `client`
-    uses that Dask client instead of starting a cluster; `on_row` sees each row written."""
+    uses that Dask client instead of starting a cluster; `on_row` sees each row written;
+    `ship_models` sends the compiled models to the workers (`campaign_ship`; default: for
+    an existing cluster, `scheduler` or `client`, whose workers may not share this disk)."""
     start = time.perf_counter()
     out = Path(out)
     (out / ROWS).mkdir(parents=True, exist_ok=True)
     sch = schema(runs)
     done = finished_keys(out, retry_errors)
     todo = [r for r in runs if r.key not in done]
-    ran = failed = 0
+    ran = failed = shipped = 0
     try:
         if todo:
             with (contextlib.nullcontext(client) if client is not None
                   else cluster_client(scheduler, workers)) as c:
+                if ship_models or (ship_models is None and (client is not None or scheduler)):
+                    shipped = len(campaign_ship.ship(c, todo))
                 ran, failed = _collect(c, todo, out, sch, keep_trajectories, progress, on_row)
     finally:  # also on Ctrl-C: results.parquet holds every finished row
         table = combine(out, runs, sch)
     return Outcome(len(runs), len(runs) - len(todo), ran, failed,
-                   time.perf_counter() - start, table)
+                   time.perf_counter() - start, table, shipped)

@@ -35,6 +35,8 @@ from rmfc_codegen.experiments.writer import write_text  # noqa: E402
 
 HEADLINE = "worst_rms"
 _JOINT = re.compile(r"^(?P<family>.+)_j(?P<joint>\d+)$")
+# the limits a run was given (a parameter scaled by the design), not what it did
+_NOT_METRIC_PREFIXES = ("effort_limit_",)
 _NOT_METRICS = {"index", "key", "status", "error", "worker", "cold", "trajectory",
                 "finished_at", *PARAMETERS}
 
@@ -53,7 +55,7 @@ def metric_names(rows: Sequence[dict]) -> list[str]:
     """Numeric columns with a value in some row, in column order (parameters excluded)."""
     if not rows:
         return []
-    return [k for k in rows[0] if k not in _NOT_METRICS
+    return [k for k in rows[0] if k not in _NOT_METRICS and not k.startswith(_NOT_METRIC_PREFIXES)
             and any(isinstance(r.get(k), int | float) and not isinstance(r.get(k), bool)
                     for r in rows)]
 

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 from rmfc_codegen.config import RMFCConfig
+from rmfc_codegen.discrete import DEFAULT_DISCRETISATION, DISCRETISATIONS
 from rmfc_codegen.errors import ExperimentError
 
 # theta0 sources: "random" is the paper's draw (Section V: beta ~ U(-10, 10), omega ~ U(0, 2)
@@ -32,6 +33,11 @@ SAMPLED_CONTROLLERS = ("exported", "casadi")
 # What integrates a sampled loop's plant: derive's own model by CVODES, or Pinocchio's ABA
 # (an engine that did not derive the controller's model; `derive.pinocchio_model`).
 PLANT_ENGINES = ("derive", "pinocchio")
+# How a sampled loop integrates the derive plant between samples (issue 13): "rk4", a fixed
+# step of classical RK4 (`c_loop.PLANT_RK4_SUBSTEPS` a period; the exported controller's
+# whole loop then runs in one C call, `experiments.c_loop`), or "cvodes" (CasADi's
+# CVODES, called from Python once a period). `plant_solver_of` picks when none is named.
+PLANT_SOLVERS = ("rk4", "cvodes")
 PRECISIONS = ("double", "float")
 OUTPUT_PERIOD = 1e-3  # s between stored samples of a continuous run (RMS, max, figures)
 MAX_STORED_SAMPLES = 50_000_000  # per array column: 50 000 s at OUTPUT_PERIOD (~400 MB)
@@ -40,7 +46,6 @@ MAX_SAMPLED_HORIZON = 1e4  # s: `rmfc sampled`'s bound on the horizon
 # discretisations (`rmfc_codegen.discrete`), encoder resolution up to 2^30 counts per
 # revolution, and a computation delay of at most 100 samples.
 SAMPLE_TIME_RANGE = (50e-6, 10e-3)
-DISCRETISATIONS = ("implicit", "explicit")
 MAX_COUNTS = 2**30
 MAX_DELAY = 100
 
@@ -81,9 +86,8 @@ class Sampled:
     controller: str = "exported"
     precision: str = "double"
     plant_engine: str = "derive"
-    # issue 11: the robust term's discretisation (`rmfc_codegen.discrete`; None: "implicit"
-    # for the CasADi controller, "explicit" for the exported C, which runs the explicit step
-    # only until it adopts the implicit one; `discretisation_of`), the effort limits tau is
+    # issue 11: the robust term's discretisation (`rmfc_codegen.discrete`; None: "implicit",
+    # the CasADi step and the exported C alike; `discretisation_of`), the effort limits tau is
     # clamped to (None: the plant arm's `effort` fields where every joint has one, else no
     # clamp; `effort_clamp` False: never), encoder counts per revolution (None: exact q and
     # qd), and the computation delay in samples (`experiments.sensors`).
@@ -97,6 +101,8 @@ class Sampled:
     viscous: tuple[float, ...] | None = None
     coulomb: tuple[float, ...] | None = None
     armature: tuple[float, ...] | None = None
+    # one of PLANT_SOLVERS, None: `plant_solver_of`'s choice
+    plant_solver: str | None = None
 
 
 @dataclass(frozen=True)
@@ -165,18 +171,25 @@ def stored_samples(experiment: Experiment) -> int:
 
 def discretisation_of(loop: Sampled) -> str:
     """The loop's discretisation, its default resolved (`Sampled.discretisation`)."""
-    if loop.discretisation is not None:
-        return loop.discretisation
-    return "explicit" if loop.controller == "exported" else "implicit"
+    return loop.discretisation if loop.discretisation is not None else DEFAULT_DISCRETISATION
+
+
+def plant_solver_of(loop: Sampled) -> str:
+    """The loop's plant solver: `Sampled.plant_solver`, else "rk4" for the exported
+    controller (its loop then runs in C, 30 times faster; RK4 at 8 steps a period is closer
+    to the exact plant than CVODES at its tolerance, `tests/test_c_loop.py`) and "cvodes"
+    for the CasADi controller (the figures of README "Digital RMFC") or with Coulomb
+    friction (its tanh(qd / 1e-3) makes the plant too stiff for a fixed step)."""
+    if loop.plant_solver is not None:
+        return loop.plant_solver
+    coulomb = loop.coulomb is not None and any(v != 0 for v in loop.coulomb)
+    return "rk4" if loop.controller == "exported" and not coulomb else "cvodes"
 
 
 def check_sampled_devices(e: Experiment, loop: Sampled) -> None:
     """The issue-11 fields of a sampled loop: discretisation, effort, quantisation, delay."""
     if discretisation_of(loop) not in DISCRETISATIONS:
         raise ExperimentError(f"--discretisation must be one of {', '.join(DISCRETISATIONS)}")
-    if discretisation_of(loop) == "implicit" and loop.controller == "exported":
-        raise ExperimentError("--discretisation implicit runs with --controller casadi: the "
-                              "exported C step is explicit until it adopts the implicit step")
     if loop.effort is not None:
         if len(loop.effort) != e.config.n or not all(
                 _is_number(v) and math.isfinite(v) and v > 0 for v in loop.effort):
@@ -235,9 +248,17 @@ def check_experiment(experiment: Experiment) -> Experiment:
             raise ExperimentError("--precision: the CasADi controller runs in double only")
         if loop.plant_engine not in PLANT_ENGINES:
             raise ExperimentError(f"--plant-engine must be one of {', '.join(PLANT_ENGINES)}")
-        if loop.plant_engine != "derive" and loop.controller == "casadi":
-            raise ExperimentError("--plant-engine pinocchio runs with --controller exported "
-                                  "(the CasADi controller folds the plant into CasADi)")
+        if loop.plant_engine != "derive" and any(
+                v is not None and any(x != 0 for x in v)
+                for v in (loop.viscous, loop.coulomb, loop.armature)):
+            raise ExperimentError("--plant-engine pinocchio: joint friction and armature "
+                                  "(--viscous, --coulomb, --armature) run with "
+                                  "--plant-engine derive only")
+        if loop.plant_solver is not None and loop.plant_solver not in PLANT_SOLVERS:
+            raise ExperimentError(f"--plant-solver must be one of {', '.join(PLANT_SOLVERS)}")
+        if loop.plant_solver == "rk4" and loop.coulomb is not None and any(loop.coulomb):
+            raise ExperimentError("--plant-solver rk4: Coulomb friction (--coulomb) makes the "
+                                  "plant too stiff for a fixed step; use --plant-solver cvodes")
         check_sampled_devices(e, loop)
         if e.config.noise.enabled and abs(e.config.noise.period - ts) > 1e-12:
             raise ExperimentError(f"--noise: the noise period {e.config.noise.period} s must "

@@ -5,7 +5,9 @@ Per joint: RMS and max |q - q_M| over the paper's windows 0-2, 2-10 and 10-20 s
 `max_abs_tau`), min ghat (eq. 15's divisor), whether theta stayed within
 eps_theta of its box (the projection of eqs. 24-28), and, for every run but the paper's own
 table, whether every value is finite. A sampled run reports its failed steps instead of
-ghat and the box (the exported step keeps those inside its state).
+ghat and the box (the exported step keeps those inside its state). Every run but the
+paper's table also reports how much of each of the plant's joint limits it used
+(`limit_use`).
 """
 
 from __future__ import annotations
@@ -60,6 +62,45 @@ def max_abs_tau(traj: object) -> np.ndarray:
     return np.vstack([np.abs(lo), np.abs(hi), tau[-1:]]).max(axis=0)
 
 
+def _fraction(peak: np.ndarray, limits: list) -> list[float | None]:
+    return [None if lim is None else float(p / lim) for p, lim in zip(peak, limits,
+                                                                        strict=True)]
+
+
+def limit_use(plant: object, traj: object) -> dict:
+    """The largest fraction of each joint limit of `plant` (a derive Arm: its links'
+    ``effort``, ``velocity`` and ``range``) the run used, None where the arm gives no limit:
+
+    - effort: max |tau| / effort (over every step where the run has tau's extremes), the
+      effort being the limits the loop clamped to where it did (`traj.effort`: --effort or
+      a campaign's effort_factor), else the arm's own;
+    - velocity: max |qd| / velocity over the stored samples;
+    - range: max |q - centre| / half range, centre = (lower + upper) / 2 (below 1: inside
+      the range), with range_margin = min over t of the distance to the nearer limit
+      (rad or m; negative: the joint left its range) and in_range = range_margin >= 0."""
+    links = plant.links
+    q, qd = np.asarray(traj.q, dtype=float), np.asarray(traj.qd, dtype=float)
+    ranges = [link.range for link in links]
+    clamped = getattr(traj, "effort", None)
+    effort = ([link.effort for link in links] if clamped is None
+              else [float(v) for v in np.asarray(clamped, dtype=float)])
+    out = {"effort": _fraction(max_abs_tau(traj), effort),
+           "velocity": _fraction(np.abs(qd).max(axis=0), [link.velocity for link in links])}
+    use, margin = [], []
+    for i, r in enumerate(ranges):
+        if r is None:
+            use.append(None)
+            margin.append(None)
+            continue
+        lo, hi = r
+        use.append(float(np.abs(q[:, i] - 0.5 * (lo + hi)).max() / (0.5 * (hi - lo))))
+        margin.append(float(np.minimum(q[:, i] - lo, hi - q[:, i]).min()))
+    out["range"] = use
+    out["range_margin"] = margin
+    out["in_range"] = [None if m is None else bool(m >= 0) for m in margin]
+    return out
+
+
 def summarise(experiment: Experiment, traj: object) -> dict:
     """The summary.json object of one run (module docstring)."""
     err = np.asarray(traj.q) - np.asarray(traj.qM)
@@ -77,14 +118,17 @@ def summarise(experiment: Experiment, traj: object) -> dict:
         out["finite"] = all_finite(traj, ("q", "qd", "tau", "ghat", "vartheta"))
         if getattr(traj, "tau_tv", None) is not None:  # N m over the run, every step
             out["tau_tv"] = [float(v) for v in traj.tau_tv]
-        # the paper's table keeps exactly its columns (tests/test_paper.py)
-        return {k: out[k] for k in PAPER_KEYS} if experiment.metrics == "paper" else out
+        if experiment.metrics == "paper":  # exactly its columns (tests/test_paper.py)
+            return {k: out[k] for k in PAPER_KEYS}
+        out["limit_use"] = limit_use(experiment.plant, traj)
+        return out
     half = len(err) // 2
     out["failed_steps"] = int(np.count_nonzero(traj.status))
     out["max_abs_error"] = [float(v) for v in np.abs(err).max(axis=0)]
     out["rms_second_half"] = [float(v) for v in np.sqrt(np.mean(err[half:] ** 2, axis=0))]
     out["finite"] = all_finite(traj, ("q", "qd", "tau"))
     out.update(sampled_metrics(experiment, traj))
+    out["limit_use"] = limit_use(experiment.plant, traj)
     return out
 
 

@@ -9,6 +9,9 @@
   docs/step-study.md).
 - `arm_experiment`: any arm from its `ArmSetup` (the arm is its own design model and plant).
 - `sampled_experiment`: any arm, the exported step once per sample period.
+- `centred_arms`: the design model and the plant with their joints measured from where the
+  default reference should swing (`design.defaults.design_centres`), for arms whose ranges
+  keep 0 near a limit (issue 12).
 """
 
 from __future__ import annotations
@@ -17,8 +20,11 @@ import math
 from dataclasses import replace
 
 import derive
+from derive.arm import shift_joint_zeros
 from rmfc_codegen import export
 from rmfc_codegen.config import RMFCConfig, paper_config
+from rmfc_codegen.design.defaults import design_centres
+from rmfc_codegen.design.reference import arm_ranges
 from rmfc_codegen.errors import ExperimentError
 from rmfc_codegen.experiments.experiment import (
     Continuous,
@@ -26,6 +32,7 @@ from rmfc_codegen.experiments.experiment import (
     Sampled,
     check_seed,
     discretisation_of,
+    plant_solver_of,
 )
 from rmfc_codegen.experiments.perturb import perturbed_plant
 from rmfc_codegen.experiments.setup import ArmSetup
@@ -140,7 +147,10 @@ def sampled_experiment(arm: object, *, horizon: float = DEFAULT_HORIZON,
                        quantisation: int | None = None, delay: int = 0,
                        viscous: tuple[float, ...] | None = None,
                        coulomb: tuple[float, ...] | None = None,
-                       armature: tuple[float, ...] | None = None) -> Experiment:
+                       armature: tuple[float, ...] | None = None,
+                       vartheta_leak: float = 0.0,
+                       omega_min: tuple[float, ...] | None = None,
+                       plant_solver: str | None = None) -> Experiment:
     """A sampled-data run designed on `arm` (the design model) with the controller the
     export would embed (`export.config_for`: the paper's numbers for the paper's arm, else
     the arm's own defaults), controlling `plant` (None: `default_plant`) perturbed by a
@@ -148,7 +158,8 @@ def sampled_experiment(arm: object, *, horizon: float = DEFAULT_HORIZON,
     when on, is config.noise with its own seed, held per sample."""
     options = export.validate_options(export.ExportOptions(
         prefix="rmfc_sampled", precision=precision, sample_time=sample_time,
-        rule_base=rule_base, seed=seed, theta0=theta0))
+        rule_base=rule_base, seed=seed, theta0=theta0, vartheta_leak=vartheta_leak,
+        omega_min=None if omega_min is None else tuple(float(v) for v in omega_min)))
     check_perturbation(payload, mass_scale)
     config = export.config_for(arm, options)
     # the sensor's noise is held per sample: its period is the sample period
@@ -162,11 +173,27 @@ def sampled_experiment(arm: object, *, horizon: float = DEFAULT_HORIZON,
                    plant_engine=plant_engine, discretisation=discretisation,
                    effort=None if effort is None else tuple(float(v) for v in effort),
                    effort_clamp=effort_clamp, quantisation=quantisation, delay=delay,
+                   plant_solver=plant_solver,
                    **{k: None if v is None else tuple(float(x) for x in v)
                       for k, v in (("viscous", viscous), ("coulomb", coulomb),
                                    ("armature", armature))})
     return Experiment(name=name, model=arm, plant=plant_arm, config=config, theta0=theta0,
                       loop=loop, horizon=horizon, seed=seed, perturbations=perturbations)
+
+
+def centred_arms(model: object, plant: object | None = None
+                 ) -> tuple[object, object, tuple[float, ...]]:
+    """(model, plant, zeros): both arms with joint i measured from zeros[i]
+    (`derive.arm.shift_joint_zeros`, exact), zeros from the design model only
+    (`design.defaults.design_centres`: the middle of a range that keeps 0 too close to a
+    limit, or a side of 0 where two joint axes would align), so that the default reference
+    swings inside every range with margin. A run of the pair reports q - zeros; add zeros for
+    the arm's own coordinate. `plant` None: the model itself."""
+    zeros = design_centres(derive.derive_dynamics(model), arm_ranges(model))
+    plant = model if plant is None else plant
+    if not any(zeros):
+        return model, plant, zeros
+    return shift_joint_zeros(model, zeros), shift_joint_zeros(plant, zeros), zeros
 
 
 def perturbation_record(payload: float, mass_scale: float) -> tuple[tuple[str, float], ...]:
@@ -193,7 +220,7 @@ def describe(experiment: Experiment) -> dict:
             if isinstance(e.loop, Continuous) else
             {"loop": "sampled", "sample_time": e.loop.sample_time,
              "controller": e.loop.controller, "precision": e.loop.precision,
-             "plant_engine": e.loop.plant_engine,
+             "plant_engine": e.loop.plant_engine, "plant_solver": plant_solver_of(e.loop),
              "discretisation": discretisation_of(e.loop), "effort": e.loop.effort,
              "effort_clamp": e.loop.effort_clamp, "quantisation": e.loop.quantisation,
              "delay": e.loop.delay, "viscous": e.loop.viscous, "coulomb": e.loop.coulomb,

@@ -30,8 +30,14 @@ from rmfc_codegen import build, discrete, export, simulate
 from rmfc_codegen.config import RMFCConfig
 from rmfc_codegen.controller import box_violation
 from rmfc_codegen.errors import ExperimentError
-from rmfc_codegen.experiments import sensors
-from rmfc_codegen.experiments.experiment import Experiment, Sampled, discretisation_of
+from rmfc_codegen.experiments import c_loop, sensors
+from rmfc_codegen.experiments.c_loop import SampledRun
+from rmfc_codegen.experiments.experiment import (
+    Experiment,
+    Sampled,
+    discretisation_of,
+    plant_solver_of,
+)
 from rmfc_codegen.experiments.perturb import JointTerms, plant_acceleration
 
 # CVODES tolerances of the plant: tight enough that the plant's own error (about 1e-8 rad
@@ -66,21 +72,6 @@ def plant_integrator(plant: object, config: RMFCConfig, sample_time: float,
     x0, p0 = ca.MX.sym("x0", 2 * n), ca.MX.sym("p", n + 1)
     xf = cvodes(x0=x0, p=p0)["xf"]
     return ca.Function("plant", [x0, p0], [xf], ["x0", "p"], ["xf"])
-
-
-@dataclass(frozen=True)
-class SampledRun:
-    """A sampled-data run: t (K+1), plant q, qd (K+1 x n) at the sample instants, the torque
-    tau (K x n) held over each period, the status of each step (K; 0 = ok)."""
-
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    tau: np.ndarray
-    status: np.ndarray
-    vartheta: np.ndarray | None = None  # (K+1 x n) the controller's, where the run has it
-    ghat: np.ndarray | None = None  # (K x n) eq. 15's divisor of each step
-    box_violation: np.ndarray | None = None  # (K) after each step, `box_violation`
 
 
 # A controller: (k, t_k, qbar, qdbar) -> (status, tau) for each period in order.
@@ -169,10 +160,12 @@ def casadi_run(
         ts = (start + np.arange(m)) * sample_time
         xo, zo, so, to, eo = folded[m](x, zk, sk, ts.reshape(1, -1), noise[start: start + m].T)
         xo, zo = np.asarray(xo), np.asarray(zo)
-        xs.extend(xo.T)
-        varthetas.extend(zo[vt].T)
-        taus.extend(np.asarray(to).T)
-        extras.extend(np.asarray(eo).T)
+        # copies, not views: a view of zo would keep the chunk's whole controller state
+        # (2.5k reals per period) alive, 20 GB over a 1 000 s run at 1 kHz
+        xs.extend(xo.T.copy())
+        varthetas.extend(zo[vt].T.copy())
+        taus.extend(np.asarray(to).T.copy())
+        extras.extend(np.asarray(eo).T.copy())
         x, zk, sk = xo[:, -1], zo[:, -1], np.asarray(so)[:, -1]
     xs, extras = np.array(xs), np.array(extras)
     return SampledRun(
@@ -199,11 +192,39 @@ def reference_trajectory(controller: object, periods: int, sample_time: float,
 
 
 
+class PlantCallback(ca.Callback):
+    """A Python plant step f(x0 [2n], p = [tau; t0] [n + 1]) -> xf [2n] as a CasADi Function,
+    so that `casadi_run` folds it into its chunks like the CVODES plant (CasADi wraps a
+    Python function only through a Callback subclass). Keep the object alive while the
+    Function is used: CasADi holds no reference to it."""
+
+    def __init__(self, step: Callable, n: int) -> None:
+        ca.Callback.__init__(self)
+        self.step, self.n = step, n
+        self.construct("python_plant", {})
+
+    def get_n_in(self) -> int:
+        return 2
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(2 * self.n if i == 0 else self.n + 1, 1)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(2 * self.n, 1)
+
+    def eval(self, arg: list) -> list:
+        return [ca.DM(self.step(arg[0], arg[1]))]
+
+
 def pinocchio_plant(plant: object, config: RMFCConfig, sample_time: float,
                     substeps: int = PINOCCHIO_SUBSTEPS) -> Callable:
     """One period of the plant by Pinocchio: f(x0 = [q; qd], p = [tau; t0]) -> xf, with
     qdd = ABA(q, qd, tau + disturbance(qd, t)) of `plant.arm` (a derive.Dynamics' arm, through
-    its URDF) and classical RK4 of `substeps` steps; the same call as `plant_integrator`."""
+    its URDF) and classical RK4 of `substeps` steps; the same call as `plant_integrator`
+    (wrap it in `PlantCallback` where a CasADi Function is needed)."""
     reference = PinocchioArm.from_arm(plant.arm)
     n = plant.n
     qd_s, t_s = ca.SX.sym("qd", n), ca.SX.sym("t")
@@ -260,14 +281,8 @@ def joint_terms(loop: Sampled, n: int) -> JointTerms | None:
 
 
 def lag_factor(delay: int, filter_samples: float) -> float:
-    """How much more the implicit step assumes its robust term moves s_i when the loop lags:
-    1 + 2 delay + filter_samples. The deadbeat fraction a of x_{k+1} = x_k - a x_{k-d} is
-    stable only for a < 2 sin(pi / (2 (2d + 1))) (1 at d = 1), so a delay of d samples takes
-    a = 1 / (1 + 2d); the velocity filter's time constant (in samples) lags qd likewise.
-    Measured at 1 kHz (nominal-clean): delay 1 with 3: 10-20 s RMS 0.0002 / 0.0005 rad
-    (0.15 / 0.20 with 1); 65 536 counts and T_f = 2 ms with 3: 0.0023 / 0.0031 (0.048 /
-    0.135 with 1)."""
-    return 1.0 + 2.0 * delay + filter_samples
+    """`discrete.lag_factor` (there, so that the exported C computes the same factor)."""
+    return discrete.lag_factor(delay, filter_samples)
 
 
 def design_coupling(controller: object, model_arm: object) -> float:
@@ -287,8 +302,9 @@ def effort_limits(loop: Sampled, plant_arm: object) -> np.ndarray | None:
 
 
 def clamped_step_fn(step: StepFn, effort: np.ndarray | None) -> StepFn:
-    """`step` with its torque clamped to [-effort, effort] (the exported C clamps nothing
-    yet, so its adaptation is not held while a joint saturates)."""
+    """`step` with its torque clamped to [-effort, effort] after it (no anti-windup: for a
+    controller that clamps nothing itself; the exported C clamps in its step since issue
+    11, `export_c_step_fn`)."""
     if effort is None:
         return step
 
@@ -297,6 +313,20 @@ def clamped_step_fn(step: StepFn, effort: np.ndarray | None) -> StepFn:
         return status, np.clip(tau, -effort, effort)
 
     return clamped
+
+
+def export_c_step_fn(host: export.HostController) -> StepFn:
+    """The exported controller's step with the NAME_SATURATED flag taken off its status (a
+    clamped step is a committed one, 0 in `SampledRun.status`; the saturation is in tau and
+    `HostController.saturated_counts`)."""
+    step = host.as_step_fn()
+    flag = int(getattr(host.lib, f"{host.prefix.upper()}_SATURATED"))
+
+    def unflagged(k: int, t: float, qbar: np.ndarray, qdbar: np.ndarray) -> tuple[int, np.ndarray]:
+        status, tau = step(k, t, qbar, qdbar)
+        return status & ~flag, tau
+
+    return unflagged
 
 
 EXPORTED_PREFIX = "rmfc_sampled"  # C prefix of the package compiled for the host
@@ -317,14 +347,23 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
     if config.noise.enabled:
         noise = simulate.make_noise_samples(config, periods * ts)[:periods]
     controller = build.build_controller(config)
+    terms = joint_terms(loop, config.n)
+    solver = plant_solver_of(loop)
+    # the exported controller with the derive plant at a fixed step: the whole loop in C
+    in_c = (loop.controller == "exported" and loop.plant_engine == "derive"
+            and solver == "rk4" and not loop.quantisation)
     if loop.plant_engine == "pinocchio":
         plant_fn = pinocchio_plant(plant, config, ts)
+        if loop.controller == "casadi":
+            plant_fn = PlantCallback(plant_fn, config.n)  # alive until this function returns
+    elif solver == "rk4":
+        plant_fn = None if in_c else c_loop.plant_rk4(plant, config, ts, terms=terms)
     else:
-        plant_fn = plant_integrator(plant, config, ts, joint_terms(loop, config.n))
+        plant_fn = plant_integrator(plant, config, ts, terms)
     x0 = np.r_[np.asarray(config.reference.q0) + e.offset, config.reference.qd0]
     effort = effort_limits(loop, e.plant)
+    scheme = discretisation_of(loop)
     if loop.controller == "casadi":
-        scheme = discretisation_of(loop)
         coupling = 1.0
         if scheme == "implicit":
             coupling = design_coupling(controller, e.model) * lag_factor(
@@ -334,13 +373,22 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
     else:
         options = export.validate_options(export.ExportOptions(
             prefix=EXPORTED_PREFIX, precision=loop.precision, sample_time=ts,
-            rule_base=config.rule_base, seed=e.seed, theta0=e.theta0))
-        # the runner's theta0 is the package's (same source, seed and design model): reuse it
-        files = export.export_package(e.model, f"{e.model.name}.toml", options, theta0)
-        host = export.HostController(files, options.prefix)
-        host.init()
-        result = run(plant_fn, clamped_step_fn(host.as_step_fn(), effort), x0, periods, ts,
-                     noise)
+            rule_base=config.rule_base, seed=e.seed, theta0=e.theta0, discretisation=scheme,
+            effort=None if effort is None else tuple(float(v) for v in effort),
+            effort_clamp=effort is not None,
+            vartheta_leak=config.adaptation.vartheta_leak,
+            omega_min=config.adaptation.omega_min))
+        # the runner's theta0 is the package's (same source, seed and design model): reuse
+        # it; the package's rho is the design model's (`export.step_coupling`), as above;
+        # the package clamps tau itself (its SATURATED flag is not a failure)
+        if in_c:
+            result = c_loop.run_c_loop(c_loop.exported_c_loop(
+                e.model, options, theta0, plant, config, terms=terms), x0, periods, ts, noise)
+        else:
+            files = c_loop.cached_package(e.model, f"{e.model.name}.toml", options, theta0)
+            host = export.HostController(files, options.prefix)
+            host.init()
+            result = run(plant_fn, export_c_step_fn(host), x0, periods, ts, noise)
     ref = reference_trajectory(controller, periods, ts, velocities=True)
     n = controller.n
     bv = None if result.box_violation is None else float(np.max(result.box_violation))

@@ -2,8 +2,10 @@
 with no malloc, no mutable globals and nothing from libc beyond <math.h>.
 
 Once per sample period Ts the caller passes the measurement (qbar, qdbar); `NAME_step`
-returns the torque for the period and advances the controller's own state
-z = [qM; qdM; theta; vartheta] and its sample counter k (the time t = k Ts) by one period;
+returns the torque for the period (its robust term implicit or explicit, clamped to the
+effort limits where given, issue 11) and advances the controller's own state
+z = [qM; qdM; theta; vartheta] (implicit: and delta, s^) and its sample counter k (the time
+t = k Ts) by one period;
 what it promises for any input (box, plausibility gate, NaN under -ffast-math, aliasing,
 time) is docs/export.md's contract (issue 16). The subpackage, in the order
 the data flows:
@@ -31,6 +33,7 @@ the data flows:
 - `host`: a package compiled for this machine and called through cffi (`HostController`).
 """
 
+from rmfc_codegen.discrete import DEFAULT_DISCRETISATION, DISCRETISATIONS
 from rmfc_codegen.errors import ExportOptionsError
 from rmfc_codegen.export.ctext import (
     ExportError,
@@ -63,6 +66,7 @@ from rmfc_codegen.export.options import (
     DOUBLE_MATH,
     MAX_PREFIX_LENGTH,
     PRECISIONS,
+    SATURATED_FLAG,
     STATUS_CODES,
     THETA0_SOURCES,
     ExportOptions,
@@ -72,6 +76,7 @@ from rmfc_codegen.export.options import (
 from rmfc_codegen.export.package import (
     ExportReport,
     config_for,
+    effort_limits,
     export_arm,
     export_command,
     export_package,
@@ -81,6 +86,7 @@ from rmfc_codegen.export.package import (
     options_digest,
     package_data,
     resolve_arm,
+    step_coupling,
     write_package,
 )
 from rmfc_codegen.export.packing import pack_work
@@ -102,16 +108,19 @@ from rmfc_codegen.export.step import (
 
 __all__ = [
     "C_KEYWORDS",
+    "DEFAULT_DISCRETISATION",
     "DEFAULT_MAX_STATE_BYTES",
     "DEFAULT_PREFIX",
     "DEFAULT_SAMPLE_TIME",
     "DEFAULT_SEED",
+    "DISCRETISATIONS",
     "DOUBLE_MATH",
     "EXAMPLE_STEPS",
     "GENERATED_DIR",
     "MAX_PREFIX_LENGTH",
     "PAPER_ARM_NAME",
     "PRECISIONS",
+    "SATURATED_FLAG",
     "STATUS_CODES",
     "THETA0_SOURCES",
     "CrossFigures",
@@ -133,6 +142,7 @@ __all__ = [
     "casadi_kernel",
     "config_for",
     "cross_figures",
+    "effort_limits",
     "embedded_step",
     "export_arm",
     "export_command",
@@ -157,6 +167,7 @@ __all__ = [
     "split_top_level",
     "state_bytes",
     "state_size",
+    "step_coupling",
     "to_single_precision",
     "tokenize",
     "update_generated",

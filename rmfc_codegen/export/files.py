@@ -19,7 +19,7 @@ import jinja2
 from rmfc_codegen import __version__
 from rmfc_codegen.export.ctext import c_array, c_literal
 from rmfc_codegen.export.limits import JUMP_MARGIN, Q_LIMIT_MARGIN, QD_LIMIT_FACTOR, Limits
-from rmfc_codegen.export.options import STATUS_CODES, ExportOptions
+from rmfc_codegen.export.options import SATURATED_FLAG, STATUS_CODES, ExportOptions
 from rmfc_codegen.export.resources import M4_CLOCK_HZ, M4_FLAGS, Resources
 from rmfc_codegen.export.resources import state_bytes as layout_bytes
 
@@ -73,6 +73,15 @@ class PackageData:
     digest: str
     command: str
     resources: Resources | None = None  # the package's figures (package.measure_resources)
+    # issue 11: the step's discretisation and its export-time constants (rho of
+    # `discrete.design_coupling` x `discrete.lag_factor`, lambda of the disturbance
+    # estimate; 1 and 0 for the explicit step), the effort limits tau is clamped to (None:
+    # no clamp) and whether the kernel returns the per-joint saturation flags
+    discretisation: str = "explicit"
+    coupling: float = 1.0
+    disturbance_gain: float = 0.0
+    effort: tuple[float, ...] | None = None
+    saturation: bool = False
 
     @property
     def real(self) -> str:
@@ -156,8 +165,18 @@ def template_values(d: PackageData) -> dict[str, object]:
         "segments": d.segments,
         "statuses": [
             {"name": name, "code": code, "text": text.replace("NAME_", p + "_")}
-            for name, code, text in STATUS_CODES
+            for name, code, text in (*STATUS_CODES, SATURATED_FLAG)
         ],
+        "discretisation": d.discretisation,
+        "implicit": d.discretisation == "implicit",
+        "coupling": c_literal(d.coupling, prec),
+        "coupling_text": f"{d.coupling:.6g}",
+        "disturbance_gain": c_literal(d.disturbance_gain, prec),
+        "effort": None if d.effort is None else [c_literal(v, prec) for v in d.effort],
+        "effort_text": "" if d.effort is None else ", ".join(f"{v:.6g}" for v in d.effort),
+        "saturation": d.saturation,
+        "saturated_flag": SATURATED_FLAG[1],
+        "memory_start": 3 * d.n + d.n_theta,
         "theta0_text": d.options.theta0_text,
         "theta0_table": c_array(d.theta0, prec),
         "vartheta0": [c_literal(v, prec) for v in d.vartheta0],

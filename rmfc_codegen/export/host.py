@@ -50,6 +50,7 @@ def host_source(files: dict[str, str], prefix: str) -> HostSource:
 #define {up}_ERR_NONFINITE ...
 #define {up}_ERR_ARGUMENT ...
 #define {up}_ERR_GATE ...
+#define {up}_SATURATED ...
 typedef {real} {prefix}_real;
 typedef struct {{ const {prefix}_real *theta0; ...; }} {prefix}_params;
 typedef struct {{
@@ -58,7 +59,8 @@ typedef struct {{
 }} {prefix}_limits;
 typedef struct {{
     {prefix}_real z[...]; unsigned long long k; {prefix}_limits limits;
-    {prefix}_real q_last[...]; unsigned long rejected; unsigned long missed; int has_last; ...;
+    {prefix}_real q_last[...]; unsigned long rejected; unsigned long missed;
+    unsigned long saturated[...]; int has_last; ...;
 }} {prefix}_state;
 extern const {prefix}_params {prefix}_default_params;
 extern const {prefix}_limits {prefix}_export_limits;
@@ -146,6 +148,10 @@ class HostController:
         """The whole NAME_state, byte for byte."""
         return bytes(self.ffi.buffer(self.state))
 
+    def saturated_counts(self) -> list[int]:
+        """Per joint, the committed steps that clamped its torque (NAME_state.saturated)."""
+        return [int(v) for v in self.state.saturated]
+
     def z(self) -> np.ndarray:
-        """The controller state z = [qM; qdM; theta; vartheta]."""
+        """The controller state z = [qM; qdM; theta; vartheta] (implicit: and delta, s^)."""
         return np.frombuffer(self.ffi.buffer(self.state.z), dtype=self.dtype).astype(float)

@@ -66,6 +66,7 @@ MACRO_SUFFIXES = (
     "H", "RMFC_CODEGEN_VERSION", "CASADI_VERSION", "CONFIG_SHA256", "N", "RULES", "N_THETA",
     "N_Z", "SAMPLE_TIME", "MU_FLOOR", "SZ_ARG", "SZ_RES", "SZ_IW", "SZ_W", "STACK_BYTES",
     "STATE_BYTES", "OK", "ERR_INPUT", "ERR_NONFINITE", "ERR_ARGUMENT", "ERR_GATE",
+    "DISCRETISATION", "COUPLING", "DISTURBANCE_GAIN", "EFFORT_CLAMP", "SATURATED",
 )
 # Names the kernel and the example use without the prefix (ctext keeps CasADi's own).
 OTHER_IDENTIFIERS = ("casadi_real", "casadi_int", "controller", "main")

@@ -8,10 +8,12 @@ Owns no equation: only the user's input. Every bound that is broken raises
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
 from rmfc_codegen.config import RULE_BASES
+from rmfc_codegen.discrete import DEFAULT_DISCRETISATION, DISCRETISATIONS
 from rmfc_codegen.errors import ExportOptionsError
 from rmfc_codegen.export.names import prefix_problem
 
@@ -21,6 +23,11 @@ DEFAULT_SEED = 0  # seed of the random theta0 embedded in the package
 PRECISIONS = ("double", "float")
 THETA0_SOURCES = ("random", "nominal")  # paper Section V / Remark 4 (spec Section 6)
 MAX_PREFIX_LENGTH = 31  # C99 guarantees 31 significant characters of external identifiers
+# The firmware's loop lag the implicit step is designed for (`discrete.lag_factor`): at most
+# MAX_DELAY samples of computation delay and a velocity filter of at most MAX_FILTER_TIME s.
+MAX_DELAY = 100
+MAX_FILTER_TIME = 1.0
+MAX_VARTHETA_LEAK = 100.0  # 1/s: a leak time constant down to 10 ms (r_vartheta = 1)
 
 # Status codes of NAME_init / NAME_step (documented in the generated README and header).
 STATUS_CODES = (
@@ -32,6 +39,11 @@ STATUS_CODES = (
     ("ERR_GATE", 4, "a measurement outside the plausibility gate (NAME_limits): q, qd "
      "or the jump of q since the last accepted sample"),
 )
+# A flag, not a code: OR-ed into NAME_OK when the step clamped a joint's torque to its effort
+# limit (and held that joint's adaptation, issue 11). Never set with an error code, so
+# (status & ~NAME_SATURATED) is NAME_OK or one of the codes above.
+SATURATED_FLAG = ("SATURATED", 16, "a flag OR-ed into OK: a joint's torque was clamped to its "
+                  "effort limit and its adaptation held (NAME_state.saturated counts)")
 
 # C99 keywords: a prefix may not be one of them (nor a <math.h> name, below).
 C_KEYWORDS = frozenset(
@@ -63,6 +75,20 @@ class ExportOptions:
     q_max: tuple[float, ...] | None = None
     qd_max: tuple[float, ...] | None = None
     dq_max: tuple[float, ...] | None = None
+    # issue 11: the robust term's discretisation (`rmfc_codegen.discrete`); the effort
+    # limits tau is clamped to (None: the arm's `effort` fields where every joint has one;
+    # effort_clamp False: never); the loop lag the implicit step assumes (`discrete.
+    # lag_factor`): computation delay in samples and the velocity filter's time constant.
+    discretisation: str = DEFAULT_DISCRETISATION
+    effort: tuple[float, ...] | None = None
+    effort_clamp: bool = True
+    delay: int = 0
+    velocity_filter: float = 0.0
+    # Long runs under noise (docs/discrete-rmfc.md "Long runs"): vartheta's leakage
+    # (`config.VARTHETA_LEAK`, 0: the paper's law) and the omega box's lower bound per joint
+    # (None: the design's, `config.Adaptation.omega_min` / `design.defaults`).
+    vartheta_leak: float = 0.0
+    omega_min: tuple[float, ...] | None = None
 
     @property
     def theta0_text(self) -> str:
@@ -109,4 +135,30 @@ def validate_options(options: ExportOptions) -> ExportOptions:
         raise ExportOptionsError(f"--seed: {options.seed!r} must be a non-negative integer")
     if options.theta0 not in THETA0_SOURCES:
         raise ExportOptionsError(f"--theta0: {options.theta0!r} is not one of {THETA0_SOURCES}")
+    if options.discretisation not in DISCRETISATIONS:
+        raise ExportOptionsError(f"--discretisation: {options.discretisation!r} is not one of "
+                                 f"{DISCRETISATIONS}")
+    if options.effort is not None and not (len(options.effort) > 0 and all(
+            _is_real(v) and math.isfinite(v) and v > 0 for v in options.effort)):
+        raise ExportOptionsError(f"--effort: {options.effort!r} must be finite numbers > 0 "
+                                 "(N m or N), one per joint")
+    d = options.delay
+    if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= MAX_DELAY:
+        raise ExportOptionsError(f"--delay: {d!r} samples must be an integer in [0, {MAX_DELAY}]")
+    f = options.velocity_filter
+    if not (_is_real(f) and math.isfinite(f) and 0 <= f <= MAX_FILTER_TIME):
+        raise ExportOptionsError(f"--velocity-filter: {f!r} s must be a number in "
+                                 f"[0, {MAX_FILTER_TIME:g}] s")
+    leak = options.vartheta_leak
+    if not (_is_real(leak) and math.isfinite(leak) and 0 <= leak <= MAX_VARTHETA_LEAK):
+        raise ExportOptionsError(f"--vartheta-leak: {leak!r} must be a number in "
+                                 f"[0, {MAX_VARTHETA_LEAK:g}] 1/s")
+    if options.omega_min is not None and not (len(options.omega_min) > 0 and all(
+            _is_real(v) and math.isfinite(v) and v > 0 for v in options.omega_min)):
+        raise ExportOptionsError(f"--omega-min: {options.omega_min!r} must be finite numbers "
+                                 "> 0, one per joint")
     return options
+
+
+def _is_real(x: object) -> bool:
+    return isinstance(x, float | int) and not isinstance(x, bool)

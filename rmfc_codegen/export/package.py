@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from derive import ArmError, arm_path, arm_to_mapping, derive_dynamics, load_any, paper_arm
+from rmfc_codegen import discrete
 from rmfc_codegen.build import build_controller
 from rmfc_codegen.config import RMFCConfig, paper_config
 from rmfc_codegen.design import ArmSetupError, arm_config, joint_ranges
@@ -67,13 +68,35 @@ def config_for(arm: object, options: ExportOptions) -> RMFCConfig:
     (with the chosen rule base), else the defaults `rmfc_codegen.design` derives from the
     arm's own joint ranges and model (reference model, labels, open parameters)."""
     if is_paper_arm(arm):
-        return paper_config(rule_base=options.rule_base)
-    try:
-        ranges = arm_joint_ranges(arm)
-        config, _, _ = arm_config(derive_dynamics(arm), ranges, rule_base=options.rule_base)
-    except (ArmSetupError, ValueError) as exc:
-        raise ExportOptionsError(f"arm: no controller configuration: {exc}") from None
-    return config
+        config = paper_config(rule_base=options.rule_base)
+    else:
+        try:
+            ranges = arm_joint_ranges(arm)
+            config, _, _ = arm_config(derive_dynamics(arm), ranges, rule_base=options.rule_base)
+        except (ArmSetupError, ValueError) as exc:
+            raise ExportOptionsError(f"arm: no controller configuration: {exc}") from None
+    return long_run_adaptation(config, options)
+
+
+def long_run_adaptation(config: RMFCConfig, options: ExportOptions) -> RMFCConfig:
+    """`config` with the options' vartheta leakage and omega lower bound (docs/discrete-
+    rmfc.md "Long runs"); unchanged at their defaults. The bound must stay inside
+    (eps_theta, omega_max) per joint: one message naming --omega-min otherwise."""
+    ad = config.adaptation
+    changes: dict[str, object] = {}
+    if options.vartheta_leak != ad.vartheta_leak:
+        changes["vartheta_leak"] = float(options.vartheta_leak)
+    if options.omega_min is not None:
+        low = tuple(float(v) for v in options.omega_min)
+        if len(low) != config.n or not all(
+                ad.eps_theta < w < hi for w, hi in zip(low, ad.omega_max, strict=True)):
+            raise ExportOptionsError(
+                f"--omega-min: {list(low)} must be {config.n} numbers, each in (eps_theta, "
+                f"omega_max) = ({ad.eps_theta:g}, {list(ad.omega_max)}) per joint")
+        changes["omega_min"] = low
+    if not changes:
+        return config
+    return dataclasses.replace(config, adaptation=dataclasses.replace(ad, **changes))
 
 
 def make_theta0(arm: object, config: RMFCConfig, options: ExportOptions) -> np.ndarray:
@@ -99,9 +122,45 @@ def gate_limits(arm: object, config: RMFCConfig, options: ExportOptions) -> Limi
     return apply_overrides(defaults, {name: getattr(options, name) for name in LIMIT_FIELDS})
 
 
-def options_digest(arm: object, config: RMFCConfig, options: ExportOptions) -> str:
-    """sha256 of the arm, the configuration and the options (canonical JSON)."""
+def effort_limits(arm: object, options: ExportOptions) -> tuple[float, ...] | None:
+    """The limits the step clamps tau to: `options.effort`, else the arm's `effort` fields
+    when every joint has one; None when `effort_clamp` is off or no limit is known. An
+    ExportOptionsError names --effort when its count is not the arm's joint count."""
+    if not options.effort_clamp:
+        return None
+    if options.effort is not None:
+        if len(options.effort) != arm.n:
+            raise ExportOptionsError(f"--effort: {len(options.effort)} limits, the arm has "
+                                     f"{arm.n} joints")
+        return tuple(float(v) for v in options.effort)
+    limits = [getattr(link, "effort", None) for link in arm.links]
+    return None if any(v is None for v in limits) else tuple(float(v) for v in limits)
+
+
+def step_coupling(arm: object, controller: object, options: ExportOptions) -> float:
+    """rho of the implicit step (`discrete.design_coupling` of the arm's own model, the
+    design model, along the controller's reference) times `discrete.lag_factor` of the
+    declared delay and velocity filter; 1 for the explicit step (unused)."""
+    if options.discretisation != "implicit":
+        return 1.0
+    ts = float(options.sample_time)
+    try:
+        rho = discrete.design_coupling(controller, derive_dynamics(arm).H)
+    except np.linalg.LinAlgError as exc:  # H^-1 is the coupling's G: one message, exit 2
+        raise ExportOptionsError(f"arm: the mass matrix is singular along the reference "
+                                 f"path ({exc}), so the implicit step has no coupling; "
+                                 "--discretisation explicit needs none") from None
+    return rho * discrete.lag_factor(options.delay, float(options.velocity_filter) / ts)
+
+
+def options_digest(arm: object, config: RMFCConfig, options: ExportOptions,
+                   constants: dict[str, object] | None = None) -> str:
+    """sha256 of the arm, the configuration, the options and the step's export-time
+    `constants` (the implicit step's coupling and disturbance gain, the effort limits;
+    canonical JSON)."""
     data = {"arm": arm_to_mapping(arm), "config": asdict(config), "options": asdict(options)}
+    if constants:
+        data["constants"] = constants
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=repr)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -113,11 +172,24 @@ def export_command(arm_name: str, options: ExportOptions) -> str:
         for name in LIMIT_FIELDS
         if getattr(options, name) is not None
     )
+    devices = ""
+    if options.effort is not None:
+        devices += " --effort " + " ".join(repr(float(v)) for v in options.effort)
+    if not options.effort_clamp:
+        devices += " --no-effort-clamp"
+    if options.delay:
+        devices += f" --delay {options.delay}"
+    if options.velocity_filter:
+        devices += f" --velocity-filter {float(options.velocity_filter)!r}"
+    if options.vartheta_leak:
+        devices += f" --vartheta-leak {float(options.vartheta_leak)!r}"
+    if options.omega_min is not None:
+        devices += " --omega-min " + " ".join(repr(float(v)) for v in options.omega_min)
     return (
         f"rmfc export-c {arm_name} --out DIR --precision {options.precision} "
         f"--sample-time {options.sample_time!r} --prefix {options.prefix} "
-        f"--rule-base {options.rule_base} --seed {options.seed} --theta0 {options.theta0}"
-        + gate
+        f"--rule-base {options.rule_base} --seed {options.seed} --theta0 {options.theta0} "
+        f"--discretisation {options.discretisation}" + gate + devices
     )
 
 
@@ -131,8 +203,16 @@ def package_data(arm: object, arm_name: str, options: ExportOptions,
     controller = build_controller(config)
     theta0 = make_theta0(arm, config, options) if theta0 is None else theta0
     mu_floor = MU_FLOOR[options.precision]
-    embedded = embedded_step(controller, float(options.sample_time), mu_floor)
+    effort = effort_limits(arm, options)
+    coupling = step_coupling(arm, controller, options)
+    gain = discrete.DISTURBANCE_GAIN if options.discretisation == "implicit" else 0.0
+    embedded = embedded_step(controller, float(options.sample_time), mu_floor,
+                             options.discretisation,
+                             None if effort is None else np.asarray(effort), coupling,
+                             discrete.DISTURBANCE_GAIN)
     step = embedded.function
+    constants = {"discretisation": options.discretisation, "coupling": coupling,
+                 "disturbance_gain": gain, "effort": effort}
     code, kernel, sz_w = casadi_kernel(step)
     if options.precision == "float":
         code = to_single_precision(code)
@@ -141,7 +221,7 @@ def package_data(arm: object, arm_name: str, options: ExportOptions,
         n=controller.n,
         rules=controller.rules,
         n_theta=controller.n * controller.n_theta,
-        n_z=state_size(controller),
+        n_z=state_size(controller, options.discretisation),
         sz_arg=int(step.sz_arg()),
         sz_res=int(step.sz_res()),
         sz_iw=int(step.sz_iw()),
@@ -158,8 +238,13 @@ def package_data(arm: object, arm_name: str, options: ExportOptions,
         limits=gate_limits(arm, config, options),
         phase_steps=phase_increments(config.reference, float(options.sample_time)),
         periods=reference_periods(config.reference),
-        digest=options_digest(arm, config, options),
+        digest=options_digest(arm, config, options, constants),
         command=export_command(arm_name, options),
+        discretisation=options.discretisation,
+        coupling=coupling,
+        disturbance_gain=gain,
+        effort=effort,
+        saturation=embedded.saturation,
     )
     return dataclasses.replace(data, resources=measure_resources(data, step))
 

@@ -100,11 +100,13 @@ def state_bytes(
     """sizeof(NAME_state) by C's layout rules: z[N_Z], theta0 (a pointer), k (unsigned long
     long, 8-byte aligned on the Cortex-M4's EABI and on LP64), limits (4 N reals),
     q_last[N], rejected and missed (unsigned long: the pointer's size on ILP32 and LP64),
-    has_last (int), z_next[N_Z], w[SZ_W], iw[SZ_IW] (absent if 0), each member at a multiple
-    of its alignment, the whole rounded up to the largest alignment."""
+    saturated[N] (unsigned long, issue 11), has_last (int), z_next[N_Z], w[SZ_W], iw[SZ_IW]
+    (absent if 0), each member at a multiple of its alignment, the whole rounded up to the
+    largest alignment."""
     members = [(real_bytes * n_z, real_bytes), (pointer_bytes, pointer_bytes), (8, 8),
                (real_bytes * 4 * n, real_bytes), (real_bytes * n, real_bytes),
-               (pointer_bytes, pointer_bytes), (pointer_bytes, pointer_bytes), (4, 4),
+               (pointer_bytes, pointer_bytes), (pointer_bytes, pointer_bytes),
+               (pointer_bytes * n, pointer_bytes), (4, 4),
                (real_bytes * n_z, real_bytes), (real_bytes * sz_w, real_bytes)]
     if sz_iw:
         members.append((4 * sz_iw, 4))

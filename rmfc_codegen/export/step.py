@@ -2,24 +2,27 @@
 
 Once per period Ts the firmware passes the measurement xbar = [qbar; qdbar] and the time t;
 the step returns the torque held over [t, t + Ts) and advances the controller's own state
-z = [qM; qdM; theta; vartheta] (`state_size`) to t + Ts. Measurement and torque held
-(zero-order hold):
-- tau = control(xbar, qM, qdM, theta, vartheta, t) from the start-of-period state (eq. 15);
+z = [qM; qdM; theta; vartheta] (implicit: and [delta; s^], `state_size`) to t + Ts.
+Measurement and torque held (zero-order hold):
+- tau of eq. 15 from the start-of-period state, its robust term explicit (varphi =
+  tanh(s phi / eps) of the measured s) or implicit (backward Euler, `discrete.
+  implicit_varphi`, docs/discrete-rmfc.md), clamped to the effort limits where given;
 - the reference model (eq. 3), which does not depend on the adaptation, by classical RK4
   (`rk4_reference`);
 - theta and vartheta by forward Euler from the start-of-period values, i.e. with the same
-  firing strengths, s_i and tau that produced the torque (eqs. 24-28 as a discrete-time
-  adaptive law).
+  firing strengths, s_i, varphi_i and tau that produced the torque (eqs. 24-28 as a
+  discrete-time adaptive law), held on a joint whose torque was clamped (anti-windup).
 
 Two formulations, the same floating-point operations in the same order (the same bits,
-tests/test_export.py): `sampled_step`, the controller's own Functions composed (the
-reference of the tests and of `rmfc sampled --controller casadi`), and `embedded_step`,
-what the C is generated from, laid out for a small work array. `sampled_step` calls the
-controller's Functions of `rmfc_codegen.build`; `embedded_step` calls the same pure laws
-they are built from (`rmfc_codegen.laws`: `sliding_variable`, `synthesis_input`,
-`control_law`, `dead_zone`, `adaptation_gains`, `parameter_boxes`, `parameter_derivative`,
-`vartheta_rate_raw`, `projection`) and `rmfc_codegen.fuzzy`'s firing strengths; this module
-adds only the layout (chunks, blocks, segments of z_next), no second copy of a law.
+tests/test_export.py, tests/test_export_implicit.py): `discrete.discrete_step` (with
+`sampled_step` its explicit form), the reference of the tests and of `rmfc sampled
+--controller casadi`, and `embedded_step`, what the C is generated from, laid out for a
+small work array. `embedded_step` calls the same pure laws the controller's Functions are
+built from (`rmfc_codegen.laws`: `sliding_variable`, `synthesis_input`, `control_law`,
+`dead_zone`, `adaptation_gains`, `parameter_boxes`, `parameter_derivative`,
+`vartheta_rate_raw`, `projection`), `rmfc_codegen.fuzzy`'s firing strengths and
+`rmfc_codegen.discrete`'s implicit term and clamp; this module adds only the layout
+(chunks, blocks, segments of z_next), no second copy of a law.
 """
 
 from __future__ import annotations
@@ -30,52 +33,24 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from rmfc_codegen import laws
+from rmfc_codegen import discrete, laws
 from rmfc_codegen.fuzzy import firing_strengths, membership, phi_term
 
 
-def state_size(controller: object) -> int:
-    """Entries of z = [qM; qdM; theta; vartheta]: 2n + n(2N+1) + n."""
-    n = controller.n
-    return 3 * n + n * controller.n_theta
+def state_size(controller: object, discretisation: str = "explicit") -> int:
+    """Entries of z = [qM; qdM; theta; vartheta] (2n + n(2N+1) + n), and for "implicit"
+    also [delta; s^] (2n, `discrete.state_size`)."""
+    return discrete.state_size(controller, discretisation)
 
 
 def sampled_step(controller: object, sample_time: float) -> ca.Function:
-    """step(z, xbar, t, theta0) -> (z_next, tau) over one sample period (module docstring).
-
-    Built from the controller's public Functions (control, adaptation, reference), inlined
-    into one flat MX graph; `cse` merges the firing strengths that control and adaptation
-    both compute. This is the reference step; the exported C comes from `embedded_step`
-    (its work array: 1.5k reals at N = 625 instead of this graph's 14k).
-    """
-    n, n_th = controller.n, controller.n * controller.n_theta
-    z = ca.MX.sym("z", state_size(controller))
-    xbar = ca.MX.sym("xbar", 2 * n)
-    t = ca.MX.sym("t")
-    theta0 = ca.MX.sym("theta0", n_th)
-    qm, qdm = z[:n], z[n : 2 * n]
-    theta, vartheta = z[2 * n : 2 * n + n_th], z[2 * n + n_th :]
-
-    (tau,) = _inline(controller.control, xbar, qm, qdm, theta, vartheta, t)
-    theta_dot, vartheta_dot = _inline(
-        controller.adaptation, xbar, qm, qdm, theta, vartheta, t, tau, theta0
-    )
-    qm_next, qdm_next = rk4_reference(controller.reference, qm, qdm, t, sample_time)
-    theta_lo, theta_hi, vartheta_hi = _box_vectors(controller)
-    z_next = ca.vertcat(
-        qm_next,
-        qdm_next,
-        clamp(theta + sample_time * theta_dot, theta_lo, theta_hi),
-        clamp(vartheta + sample_time * vartheta_dot, -vartheta_hi, vartheta_hi),
-    )
-    return ca.Function(
-        "step",
-        [z, xbar, t, theta0],
-        [z_next, tau],
-        ["z", "xbar", "t", "theta0"],
-        ["z_next", "tau"],
-        {"cse": True},
-    )
+    """step(z, xbar, t, theta0) -> (z_next, tau) over one sample period (module docstring):
+    `discrete.discrete_step(controller, Ts, "explicit")`, the controller's public Functions
+    (control, adaptation, reference) inlined into one flat MX graph, `cse` merging the
+    firing strengths that control and adaptation both compute. The reference step of the
+    explicit package; the exported C comes from `embedded_step` (its work array: 1.5k
+    reals at N = 625 instead of this graph's 14k)."""
+    return discrete.discrete_step(controller, sample_time, "explicit")
 
 
 def clamp(x: ca.MX, lower: object, upper: object) -> ca.MX:
@@ -92,59 +67,31 @@ def clamp_bounds(box: tuple[float, float], eps_theta: float) -> tuple[float, flo
     return box[0] - eps_theta, box[1] + eps_theta
 
 
-def theta_box(controller: object) -> tuple[np.ndarray, np.ndarray]:
+def theta_box(controller: object,
+              discretisation: str = "explicit") -> tuple[np.ndarray, np.ndarray]:
     """(lower, upper) of the whole state z that the step keeps (`clamp`): -inf / inf for
-    qM and qdM, the boxes plus eps_theta for theta and vartheta (issue 16, item 1)."""
-    theta_lo, theta_hi, vartheta_hi = (np.asarray(v).ravel() for v in _box_vectors(controller))
+    qM and qdM, the boxes plus eps_theta for theta and vartheta (`discrete.step_box`, issue
+    16, item 1), and -inf / inf for the implicit step's delta and s^ (the finite check alone
+    covers them)."""
+    lower, upper = discrete.step_box(controller)
     free = np.full(2 * controller.n, np.inf)
-    return (np.concatenate([-free, theta_lo, -vartheta_hi]),
-            np.concatenate([free, theta_hi, vartheta_hi]))
-
-
-def _box_vectors(controller: object) -> tuple[ca.DM, ca.DM, ca.DM]:
-    """(lower, upper) of theta, joint-major like z (beta_i: N, omega_i: N + 1), and the
-    upper bound of vartheta, each widened by eps_theta (`clamp_bounds`)."""
-    ad, rules = controller.config.adaptation, controller.rules
-    lower, upper = [], []
-    for i in range(controller.n):
-        beta_box, omega_box = laws.parameter_boxes(ad, i)
-        for box, count in ((beta_box, rules), (omega_box, rules + 1)):
-            lo, hi = clamp_bounds(box, ad.eps_theta)
-            lower += [lo] * count
-            upper += [hi] * count
-    vmax = [clamp_bounds((-v, v), ad.eps_theta)[1] for v in ad.vartheta_max]
-    return ca.DM(lower), ca.DM(upper), ca.DM(vmax)
-
-
-def _inline(f: ca.Function, *args: ca.MX) -> list[ca.MX]:
-    """f(*args) expanded into the caller's graph (always_inline), not a call node."""
-    return f.call(list(args), True, False)
+    memory = free if discretisation == "implicit" else free[:0]
+    return (np.concatenate([-free, lower, -memory]), np.concatenate([free, upper, memory]))
 
 
 def rk4_reference(
     reference: ca.Function, qm: ca.MX, qdm: ca.MX, t: ca.MX, h: float
 ) -> tuple[ca.MX, ca.MX]:
-    """One classical RK4 step of the reference model (qM, qdM)' = reference(qM, qdM, t)."""
-    k1 = _inline(reference, qm, qdm, t)
-    k2 = _inline(reference, qm + h / 2 * k1[0], qdm + h / 2 * k1[1], t + h / 2)
-    k3 = _inline(reference, qm + h / 2 * k2[0], qdm + h / 2 * k2[1], t + h / 2)
-    k4 = _inline(reference, qm + h * k3[0], qdm + h * k3[1], t + h)
-    qm_next = qm + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-    qdm_next = qdm + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-    return qm_next, qdm_next
+    """One classical RK4 step of the reference model (qM, qdM)' = reference(qM, qdM, t):
+    `discrete.reference_step`, the one formulation of the CasADi and the exported step."""
+    return discrete.reference_step(reference, qm, qdm, t, h)
 
 
-def initial_z(controller: object, theta0: np.ndarray) -> np.ndarray:
-    """z(0) = [qM0; qdM0; theta0; vartheta0] from the configuration (spec Section 2)."""
-    config = controller.config
-    return np.concatenate(
-        [
-            np.asarray(config.reference.q0, dtype=float),
-            np.asarray(config.reference.qd0, dtype=float),
-            np.asarray(theta0, dtype=float).ravel(),
-            np.asarray(config.adaptation.vartheta0, dtype=float),
-        ]
-    )
+def initial_z(controller: object, theta0: np.ndarray,
+              discretisation: str = "explicit") -> np.ndarray:
+    """z(0) = [qM0; qdM0; theta0; vartheta0] from the configuration (spec Section 2), and
+    for "implicit" delta = s^ = 0 (`discrete.initial_z`)."""
+    return discrete.initial_z(controller, theta0, discretisation)
 
 
 # --- the embedded step: the same equations, laid out for a small work array -------------------
@@ -183,14 +130,18 @@ class EmbeddedStep:
     2 pi + phase_i however long the controller runs. A scalar t (CasADi repeats it) is the
     step of `sampled_step`.
 
-    Output 0 is tau; output k >= 1 is the slice `segments[k - 1] = (start, length)` of
-    z_next, written by the kernel straight into NAME_state.z_next (the segments cover z
-    once). `functions`: every CasADi Function the step calls, by name.
+    Output 0 is tau (clamped to the effort limits where given); output k in 1..len(segments)
+    is the slice `segments[k - 1] = (start, length)` of z_next, written by the kernel
+    straight into NAME_state.z_next (the segments cover z once). With effort limits
+    (`saturation`), one more output: per joint 1 where the unclamped torque exceeded its
+    limit (clamped, adaptation held), else 0. `functions`: every CasADi Function the step
+    calls, by name.
     """
 
     function: ca.Function
     segments: tuple[tuple[int, int], ...]
     functions: dict[str, ca.Function]
+    saturation: bool = False
 
 
 def chunk_size(rules: int) -> int:
@@ -285,25 +236,36 @@ def floored_firing_strengths(xbar: ca.MX, labels, base, floor: float) -> list[ca
     return [cache[inputs] for inputs in base.inputs]
 
 
-def embedded_step(controller: object, sample_time: float, mu_floor: float = 0.0) -> EmbeddedStep:
-    """The step of `sampled_step`, formulated for a small work array (docs/export.md).
+def embedded_step(controller: object, sample_time: float, mu_floor: float = 0.0,
+                  discretisation: str = "explicit", effort: np.ndarray | None = None,
+                  coupling: float = 1.0,
+                  disturbance_gain: float = discrete.DISTURBANCE_GAIN) -> EmbeddedStep:
+    """The step of `discrete.discrete_step(controller, Ts, discretisation, effort, coupling,
+    disturbance_gain)` (explicit without effort: `sampled_step`), formulated for a small
+    work array (docs/export.md).
 
-    Same equations, same floating-point operations in the same order (so the same bits as
-    `sampled_step`, checked by the tests), but: the firing strengths are one N-vector held
-    as a k x N/k matrix and never copied ([mu; 1] is not formed: ghat_i = omega_i[:N] . mu +
+    Same equations, same floating-point operations in the same order (so the same bits,
+    checked by the tests), but: the firing strengths are one N-vector held as a k x N/k
+    matrix and never copied ([mu; 1] is not formed: ghat_i = omega_i[:N] . mu +
     omega_i[N]); theta advances block by block through a small kernel mapped over chunks of
-    k rules, each block written straight into z_next, so no N-vector of the adaptation
-    law is live beyond one chunk; a joint inside its dead zone skips its update (a copy).
+    k rules, each block written straight into z_next, so no N-vector of the adaptation law
+    is live beyond one chunk; a joint inside its dead zone skips its update (a copy).
+    "implicit": varphi of `discrete.implicit_varphi` (eq. 15's robust term by backward
+    Euler, 12 unrolled Newton steps per joint) and z's two more segments delta, s^.
+    `effort`: tau clamped (`discrete.anti_windup`), the hold of a saturated joint folded
+    into its dead-zone gate (the block switch's "keep" branch: `discrete_step`'s bits).
     `mu_floor` > 0 floors the firing strengths (`MU_FLOOR`; 0: the bits of `sampled_step`).
     """
+    discrete.check_discretisation(discretisation)
     config, n, rules = controller.config, controller.n, controller.rules
     n_th, ad, ts = controller.n_theta, config.adaptation, float(sample_time)
-    z = ca.MX.sym("z", state_size(controller))
+    z = ca.MX.sym("z", state_size(controller, discretisation))
     xbar = ca.MX.sym("xbar", 2 * n)
     t = ca.MX.sym("t", n)  # each joint's reference time (`time_inputs`)
     theta0 = ca.MX.sym("theta0", n * n_th)
     qm, qdm = z[:n], z[n : 2 * n]
-    theta, vartheta = z[2 * n : 2 * n + n * n_th], z[2 * n + n * n_th :]
+    end = 2 * n + n * n_th  # theta ends, vartheta starts
+    theta, vartheta = z[2 * n : end], z[end : end + n]
     qbar, qdbar = xbar[:n], xbar[n:]
     k = chunk_size(rules)
 
@@ -324,13 +286,20 @@ def embedded_step(controller: object, sample_time: float, mu_floor: float = 0.0)
     phis = [phi_term(m) for m in mu]
     phi = ca.vertcat(*phis) if not controller.rule_base.shared else ca.repmat(phis[0], n, 1)
     s = laws.sliding_variable(qbar - qm, qdbar - qdm, controller.P)
-    varphi = ca.tanh(s * phi / ad.eps)
+    memory: list[ca.MX] = []
+    if discretisation == "implicit":
+        varphi, memory = discrete.implicit_varphi(
+            controller, ts, s, phi, qbar - qm, qdbar - qdm, vartheta, z[end + n : end + 2 * n],
+            z[end + 2 * n :], coupling, disturbance_gain)
+    else:
+        varphi = ca.tanh(s * phi / ad.eps)
     ell = laws.synthesis_input(qbar, qdbar, t, config.reference)
     fhat = ca.vertcat(*[ca.dot(as_chunks(beta(theta, i), k), mu[i]) for i in range(n)])
     ghat = ca.vertcat(
         *[ca.dot(as_chunks(omega(theta, i), k), mu[i]) + omega_last(theta, i) for i in range(n)]
     )
     tau = laws.control_law(ell, fhat, ghat, varphi * vartheta, phi)
+    tau, hold = discrete.anti_windup(tau, effort)
 
     # rmfc_codegen.controller.adaptation_law (the same laws, gains first), block by block.
     blocks = _BlockKernels(rules, ad, ts)
@@ -340,6 +309,8 @@ def embedded_step(controller: object, sample_time: float, mu_floor: float = 0.0)
     for i in range(n):
         s_i, tau_i = s[i], tau[i]
         gate = laws.dead_zone(s_i, ad.d0[i])
+        if effort is not None:  # anti-windup: a saturated joint takes the "keep" branch
+            gate = gate * hold[i]
         a_beta, b_beta, a_omega, b_omega = laws.adaptation_gains(gate, s_i, tau_i, ad, i)
         beta_box, omega_box = laws.parameter_boxes(ad, i)
         start = 2 * n + i * n_th
@@ -363,7 +334,8 @@ def embedded_step(controller: object, sample_time: float, mu_floor: float = 0.0)
         )
         segments += [(start, rules), (start + rules, rules), (start + 2 * rules, 1)]
         raw_vartheta = laws.vartheta_rate_raw(
-            gate, phi[i], varphi[i], s_i, vartheta[i], ad.vartheta0[i], ad.sigma2, ad.r_vartheta[i]
+            gate, phi[i], varphi[i], s_i, vartheta[i], ad.vartheta0[i], ad.sigma2, ad.r_vartheta[i],
+            ad.vartheta_leak,
         )
         vartheta_dot = laws.projection(
             vartheta[i], raw_vartheta, -ad.vartheta_max[i], ad.vartheta_max[i], ad.eps_theta
@@ -374,7 +346,10 @@ def embedded_step(controller: object, sample_time: float, mu_floor: float = 0.0)
     rates = laws.reference_model(qm_s, qdm_s, t, config.reference)
     reference = ca.Function("reference_n", [qm_s, qdm_s, t], list(rates))
     qm_next, qdm_next = rk4_reference(reference, qm, qdm, t, ts)
-    outputs += [ca.vertcat(*vartheta_next), qm_next, qdm_next]
-    segments += [(2 * n + n * n_th, n), (0, n), (n, n)]
+    outputs += [ca.vertcat(*vartheta_next), qm_next, qdm_next, *memory]
+    segments += [(end, n), (0, n), (n, n)]
+    segments += [(end + n * (j + 1), n) for j in range(len(memory))]
+    if effort is not None:
+        outputs.append(1 - hold)  # the saturation flags (not a segment of z_next)
     function = ca.Function("step", [z, xbar, t, theta0], outputs, {"cse": True})
-    return EmbeddedStep(function, tuple(segments), blocks.functions)
+    return EmbeddedStep(function, tuple(segments), blocks.functions, effort is not None)
