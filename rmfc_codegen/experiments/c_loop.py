@@ -91,28 +91,30 @@ def plant_rk4(plant: object, config: RMFCConfig, sample_time: float,
     Delta(qd, t) of eq. 32 (`build.disturbance`), qdd = `plant_acceleration` (derive's
     forward dynamics, with friction and armature `terms` where given): the right-hand side
     of `sampled_loop.plant_integrator`, integrated at a fixed step instead of by CVODES.
-    One expanded SX Function (no CasADi calls left inside, so its C is one flat kernel)."""
+    One SX Function of one step (expanded: no CasADi calls inside) folded `substeps` times."""
     if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
         raise ExperimentError(f"--plant-substeps: {substeps!r} must be an integer >= 1")
     n, h = config.n, float(sample_time) / substeps
-    x0, p = ca.SX.sym("x0", 2 * n), ca.SX.sym("p", n + 1)
-    tau, t0 = p[:n], p[n]
+    x, t, tau = ca.SX.sym("x", 2 * n), ca.SX.sym("t"), ca.SX.sym("tau", n)
 
     def rate(x: ca.SX, t: ca.SX) -> ca.SX:
         q, qd = x[:n], x[n:]
         tau_d = tau + build.disturbance(qd, t, config.disturbance, n)
         return ca.vertcat(qd, plant_acceleration(plant, q, qd, tau_d, terms))
 
-    x = x0
-    for k in range(substeps):
-        t = t0 + k * h
-        k1 = rate(x, t)
-        k2 = rate(x + 0.5 * h * k1, t + 0.5 * h)
-        k3 = rate(x + 0.5 * h * k2, t + 0.5 * h)
-        k4 = rate(x + h * k3, t + h)
-        x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    fn = ca.Function(f"{SYMBOL}_plant", [x0, p], [x], ["x0", "p"], ["xf"])
-    return fn.expand()
+    k1 = rate(x, t)
+    k2 = rate(x + 0.5 * h * k1, t + 0.5 * h)
+    k3 = rate(x + 0.5 * h * k2, t + 0.5 * h)
+    k4 = rate(x + h * k3, t + h)
+    step = ca.Function(f"{SYMBOL}_plant_step", [x, t, tau],
+                       [x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)])
+    # the substeps as a fold of the one step, so that the generated C holds the step once
+    # and a loop (an expanded period was 8x the C, most of a first run's compile time);
+    # step k starts at t0 + k h, the same sum the expanded form took
+    x0, p = ca.MX.sym("x0", 2 * n), ca.MX.sym("p", n + 1)
+    starts = p[n] + ca.DM([[k * h for k in range(substeps)]])
+    states = step.mapaccum("substeps", substeps)(x0, starts, ca.repmat(p[:n], 1, substeps))
+    return ca.Function(f"{SYMBOL}_plant", [x0, p], [states[:, -1]], ["x0", "p"], ["xf"])
 
 
 @dataclass(frozen=True)
