@@ -174,3 +174,28 @@ def test_recursive_form_matches_pinocchio_crba_rnea_aba(robot: str, tmp_path: Pa
     worst = relative_errors(dyn, reference,
                             random_states(imp.arm, np.random.default_rng(5), 8))
     assert max(worst.values()) < 1e-9, worst
+
+
+@pytest.mark.parametrize("name", ["paper_2link", "ur5_like"])
+def test_shared_subexpressions_change_no_bit(name: str) -> None:
+    """`casadi_functions` runs CasADi's cse on the translated outputs: fewer operations, and
+    H, C qd, g and the forward dynamics equal the unshared expressions bit for bit."""
+    from_cse = derive.derive_dynamics(derive.shipped_arm(name))
+    n = from_cse.n
+    q, qd, tau = ca.SX.sym("q", n), ca.SX.sym("qd", n), ca.SX.sym("tau", n)
+    ex = to_casadi(from_cse.model, q, qd)
+    plain = ca.Function("plain", [q, qd, tau], [ex["H"], ex["Cqd"], ex["g"],
+                                                ldl_solve(ex["H"], tau - ex["Cqd"] - ex["g"])])
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        x = [rng.uniform(-3, 3, n) for _ in range(3)]
+        h, cqd, g, qdd = (np.asarray(v) for v in plain(*x))
+        np.testing.assert_array_equal(np.asarray(from_cse.H(x[0])), h)
+        np.testing.assert_array_equal(np.asarray(from_cse.Cqd(x[0], x[1])), cqd)
+        np.testing.assert_array_equal(np.asarray(from_cse.g(x[0])), g)
+        np.testing.assert_array_equal(np.asarray(from_cse.forward(*x)), qdd)
+    skip = {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST}
+    ops = sum(from_cse.H.instruction_id(k) not in skip for k in range(from_cse.H.n_instructions()))
+    plain_h = ca.Function("h", [q], [ex["H"]])
+    assert ops <= sum(plain_h.instruction_id(k) not in skip
+                      for k in range(plain_h.n_instructions()))
