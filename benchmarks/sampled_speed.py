@@ -71,16 +71,9 @@ def numpy_plant(plant, config, ts: float, substeps: int):
         return np.r_[x[n:], plant.forward_dynamics(x[:n], x[n:], tau + delta(x[n:], t))]
 
     def step(x, p):
-        x, p = np.asarray(x, float), np.asarray(p, float)
-        tau, t0 = p[:n], float(p[n])
-        for k in range(substeps):
-            t = t0 + k * h
-            k1 = rate(x, tau, t)
-            k2 = rate(x + 0.5 * h * k1, tau, t + 0.5 * h)
-            k3 = rate(x + 0.5 * h * k2, tau, t + 0.5 * h)
-            k4 = rate(x + h * k3, tau, t + h)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return x
+        p = np.asarray(p, float)
+        return sampled_loop.rk4_period(rate, np.asarray(x, float), p[:n], float(p[n]), h,
+                                       substeps)
 
     return step
 
@@ -115,7 +108,7 @@ def numba_plant(plant, config, ts: float, substeps: int):
         out[n:] = np.linalg.solve(mass(q), tau + d - cqd(q, qd) - grav(q))
         return out
 
-    @numba.njit(cache=False)
+    @numba.njit(cache=False)  # `sampled_loop.rk4_period` compiled: Numba needs its own copy
     def step(x, p):
         tau, t0 = p[:n], p[n]
         for k in range(substeps):

@@ -251,16 +251,17 @@ def test_sampled_exported_with_effort_is_the_casadi_loop(tmp_path):
 
 def test_long_run_options_reach_the_exported_step(tmp_path):
     """--vartheta-leak and --omega-min (docs/discrete-rmfc.md, Long runs) change the exported
-    C's adaptation as they change the CasADi step's: the two closed loops agree, and differ
-    from the paper's law (which they would not if the C ignored the options)."""
+    C's adaptation as they change the CasADi step's: the two closed loops agree, and the
+    leak alone moves the CasADi loop (so the agreement could not hold if the C ignored it)."""
+    floor = ["--omega-min", "0.03", "0.125"]
     outs = {}
-    for name, ctl, extra in (("c", "exported", True), ("v", "casadi", True),
-                             ("paper", "exported", False)):
+    for name, ctl, opts in (("c", "exported", ["--vartheta-leak", "0.3", *floor]),
+                            ("v", "casadi", ["--vartheta-leak", "0.3", *floor]),
+                            ("no_leak", "casadi", floor)):
         out = tmp_path / name
-        opts = ["--vartheta-leak", "0.3", "--omega-min", "0.03", "0.125"] if extra else []
         assert main(["sampled", "paper_2link", "--horizon", "0.5", "--controller", ctl,
                      "--theta0", "random", "--plant-solver", "cvodes", "--out", str(out),
                      *opts]) == 0
         outs[name] = np.loadtxt(out / "results.csv", delimiter=",", skiprows=1)
     np.testing.assert_allclose(outs["c"][:, 1:], outs["v"][:, 1:], atol=1e-12)
-    assert np.abs(outs["c"][:, 1:] - outs["paper"][:, 1:]).max() > 1e-9
+    assert np.abs(outs["v"][:, 1:] - outs["no_leak"][:, 1:]).max() > 1e-6

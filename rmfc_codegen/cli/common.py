@@ -15,10 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import derive
-from derive.singular import mass_matrix_problems
 from rmfc_codegen import export
 from rmfc_codegen.config import RULE_BASES
-from rmfc_codegen.design import joint_ranges
 from rmfc_codegen.errors import UserError
 from rmfc_codegen.experiments import presets, runner
 from rmfc_codegen.experiments.writer import write_text
@@ -190,10 +188,6 @@ def centred_arms(model: object, plant: object | None) -> tuple[object, object, t
     """`presets.centred_arms`: the joints whose range keeps 0 too close to a limit (or whose
     axes would align at 0) measured from a centre, so that the default reference swings
     inside every range; says so on stderr, since q is then reported from that centre."""
-    ranges = joint_ranges(model.joint_types, arm_limits(model))
-    if mass_matrix_problems(model, derive.derive_dynamics(model), ranges):
-        # leave the arm as it is: `setup.setup_for` refuses it with the link named
-        return model, model if plant is None else plant, (0.0,) * model.n
     model, plant, zeros = presets.centred_arms(model, plant)
     if any(zeros):
         shown = ", ".join(f"{z:.4g}" for z in zeros)

@@ -21,11 +21,12 @@ from dataclasses import replace
 
 import derive
 from derive.arm import shift_joint_zeros
+from derive.singular import mass_matrix_problems
 from rmfc_codegen import export
 from rmfc_codegen.config import RMFCConfig, paper_config
 from rmfc_codegen.design.defaults import design_centres
 from rmfc_codegen.design.reference import arm_ranges
-from rmfc_codegen.errors import ExperimentError
+from rmfc_codegen.errors import ArmSetupError, ExperimentError
 from rmfc_codegen.experiments.experiment import (
     Continuous,
     Experiment,
@@ -189,7 +190,11 @@ def centred_arms(model: object, plant: object | None = None
     limit, or a side of 0 where two joint axes would align), so that the default reference
     swings inside every range with margin. A run of the pair reports q - zeros; add zeros for
     the arm's own coordinate. `plant` None: the model itself."""
-    zeros = design_centres(derive.derive_dynamics(model), arm_ranges(model))
+    dynamics, ranges = derive.derive_dynamics(model), arm_ranges(model)
+    singular = mass_matrix_problems(model, dynamics, ranges)
+    if singular:  # the centres' design inverts H along candidate paths, as setup_for does
+        raise ArmSetupError("; ".join(singular))
+    zeros = design_centres(dynamics, ranges)
     plant = model if plant is None else plant
     if not any(zeros):
         return model, plant, zeros

@@ -238,18 +238,25 @@ def pinocchio_plant(plant: object, config: RMFCConfig, sample_time: float,
         return np.r_[qd, reference.forward_dynamics(q, qd, tau + extra)]
 
     def step(x0: object, p: object) -> np.ndarray:
-        x, p = np.asarray(x0, float).ravel(), np.asarray(p, float).ravel()
-        tau, t0 = p[:n], float(p[n])
-        for k in range(substeps):
-            t = t0 + k * h
-            k1 = rate(x, tau, t)
-            k2 = rate(x + 0.5 * h * k1, tau, t + 0.5 * h)
-            k3 = rate(x + 0.5 * h * k2, tau, t + 0.5 * h)
-            k4 = rate(x + h * k3, tau, t + h)
-            x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        return x
+        p = np.asarray(p, float).ravel()
+        return rk4_period(rate, np.asarray(x0, float).ravel(), p[:n], float(p[n]), h,
+                          substeps)
 
     return step
+
+
+def rk4_period(rate: Callable, x: np.ndarray, tau: np.ndarray, t0: float, h: float,
+               substeps: int) -> np.ndarray:
+    """`substeps` classical RK4 steps of h from t0 of x' = rate(x, tau, t), tau held: one
+    sample period of a plant in NumPy (step k starts at t0 + k h)."""
+    for k in range(substeps):
+        t = t0 + k * h
+        k1 = rate(x, tau, t)
+        k2 = rate(x + 0.5 * h * k1, tau, t + 0.5 * h)
+        k3 = rate(x + 0.5 * h * k2, tau, t + 0.5 * h)
+        k4 = rate(x + h * k3, tau, t + h)
+        x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
 
 
 @dataclass(frozen=True)
@@ -350,8 +357,7 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
     terms = joint_terms(loop, config.n)
     solver = plant_solver_of(loop)
     # the exported controller with the derive plant at a fixed step: the whole loop in C
-    in_c = (loop.controller == "exported" and loop.plant_engine == "derive"
-            and solver == "rk4" and not loop.quantisation)
+    in_c = loop.controller == "exported" and loop.plant_engine == "derive" and solver == "rk4"
     if loop.plant_engine == "pinocchio":
         plant_fn = pinocchio_plant(plant, config, ts)
         if loop.controller == "casadi":
