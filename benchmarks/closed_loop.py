@@ -26,11 +26,15 @@ In the adapting regime (a) and (b) run `--short` seconds (their rate is what is 
 Each backend runs once untimed on a short horizon first (compiling, JIT), then the horizon is
 timed, best of --repeat (one run in the full regime). Rates and ratios use CPU time of this
 process (the machine is shared; wall is printed too). Operations executed per evaluation are
-counted on the SX expansion of the Functions the driver actually calls (gates + rhs_still
-inside the dead zones, gates + rhs outside) plus the RK4 passes over the entries that move
-(13 operations per entry and step) and the box check of a step that moved theta; the peak is
-one core's, measured by a small generated C kernel (FMA, vectorised). The last line is one
-JSON object.
+counted for the driver on what it runs (`driver_ops`: the SX expansion of
+`<p>_rule_memberships` and `<p>_rhs_sums`, its C loops of firing strengths, rule sums, rule
+rates, RK4 sums and box check by the per-entry counts in rmfc_codegen.driver), for the
+Numba peer from its loop bodies (numba_loop.numba_ops), both with the fraction of
+(evaluation, joint) pairs that adapt; and the minimum any implementation of these
+equations executes (`minimum_ops`). The peak is one core's, measured by a small generated C
+kernel (FMA, vectorised, in registers), the sqrt rate by a vectorised pass; "best possible"
+is Numba's time over the longer of the minimum operations at that peak and phi's square
+roots at that rate. The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ import numpy as np  # noqa: E402
 
 import derive  # noqa: E402
 from rmfc_codegen import build, compile, initialise, simulate  # noqa: E402
+from rmfc_codegen import driver as drv  # noqa: E402
 from rmfc_codegen import reference_numpy as rn  # noqa: E402
 from rmfc_codegen.backends import compiled_closed_loop  # noqa: E402
 from rmfc_codegen.config import paper_config  # noqa: E402
@@ -64,19 +69,45 @@ AGREE_NUMPY = 1e-7  # ... and the NumPy baseline, the Numba peer
 RHS_NUMBA = 1e-12  # Numba rhs against reference_numpy.rhs, relative
 
 PEAK_SOURCE = """
-/* 64 independent lanes of a multiply-add: vectorises to 8 zmm / 16 ymm chains, enough to
-   cover the FMA latency; 2 floating-point operations per lane and iteration. */
-double peak_kernel(long long iters) {
-  double acc[64], s = 0;
-  long long i;
-  int j;
-  for (j = 0; j < 64; ++j) acc[j] = 1.0 + 1e-3 * j;
-  for (i = 0; i < iters; ++i)
-    for (j = 0; j < 64; ++j) acc[j] = acc[j] * 0.9999999 + 1e-7;
-  for (j = 0; j < 64; ++j) s += acc[j];
-  return s;
+/* Twelve independent chains of a multiply-add on vectors of W/8 doubles, held in registers
+   (GCC vector extensions), enough to cover the FMA latency on both ports; 2 floating-point
+   operations per lane and iteration. (An array of accumulators instead goes through memory
+   on every iteration: it measured 13.5 Gflop/s where this gives 56 (W = 32) and 104 (W = 64)
+   on the same core.) */
+#define PEAK(W) \\
+double peak_kernel##W(long long iters) { \\
+  typedef double vd __attribute__((vector_size(W))); \\
+  vd a[12], c, d; \\
+  double s = 0; \\
+  long long i; \\
+  int j, k; \\
+  for (j = 0; j < W / 8; ++j) { c[j] = 0.9999999; d[j] = 1e-7; } \\
+  for (k = 0; k < 12; ++k) for (j = 0; j < W / 8; ++j) a[k][j] = 1.0 + 1e-3 * (k * 8 + j); \\
+  for (i = 0; i < iters; ++i) { \\
+    a[0] = a[0] * c + d; a[1] = a[1] * c + d; a[2] = a[2] * c + d; a[3] = a[3] * c + d; \\
+    a[4] = a[4] * c + d; a[5] = a[5] * c + d; a[6] = a[6] * c + d; a[7] = a[7] * c + d; \\
+    a[8] = a[8] * c + d; a[9] = a[9] * c + d; a[10] = a[10] * c + d; a[11] = a[11] * c + d; \\
+  } \\
+  for (k = 0; k < 12; ++k) for (j = 0; j < W / 8; ++j) s += a[k][j]; \\
+  return s; \\
+}
+PEAK(32)
+PEAK(64)
+
+/* reps passes of sqrt over n doubles, as the rule sums take phi's (vectorised by
+   -fvect-cost-model=dynamic); x[0] moves by a tiny amount between passes, so that each one
+   is computed. */
+void sqrt_passes(double* restrict x, double* restrict y, long long n, long long reps) {
+  long long i, r;
+  for (r = 0; r < reps; ++r) {
+    for (i = 0; i < n; ++i) y[i] = sqrt(x[i]);
+    x[0] += y[n - 1] * 1e-30;
+  }
 }
 """
+PEAK_CDEF = """double peak_kernel32(long long iters);
+double peak_kernel64(long long iters);
+void sqrt_passes(double* x, double* y, long long n, long long reps);"""
 
 
 def rhs_operations(rhs: ca.Function) -> tuple[int, dict[str, int]]:
@@ -91,24 +122,97 @@ def rhs_operations(rhs: ca.Function) -> tuple[int, dict[str, int]]:
     return sum(counts.values()), dict(counts.most_common())
 
 
-def core_peak(seconds: float = 0.3) -> float:
-    """Floating-point operations per second of one core on PEAK_SOURCE (FMA allowed)."""
+def driver_ops(cl, ops_of: dict, adapting: float) -> tuple[float, float]:
+    """(operations the driver executes per evaluation, what it executes without the
+    per-joint adaptation) when a fraction `adapting` of the (evaluation, joint) pairs adapts.
+    Split driver (`driver.driver_source` with rule blocks): rule_memberships and rhs_sums
+    (SX counts), the firing strengths and rule sums in C, the RK4 sums of the ungated
+    entries; per adapting joint the C rate, RK4 and box passes over its theta span
+    (driver.*_OPS_* constants)."""
+    n, rules = cl.config.n, cl.controller.rules
+    nx, nt = cl.n_x, cl.n_p
+    if cl.rule_blocks:
+        groups = {b.mu_start: b.memberships for b in cl.rule_blocks}
+        sums = rules * (len(groups) * drv.SUM_OPS_PER_STRENGTH
+                        + 2 * n * drv.SUM_OPS_PER_DOT_ENTRY)
+        sums += sum(drv.firing_products(m) for m in groups.values())
+        still = (ops_of["rule_memberships"] + sums + ops_of["rhs_sums"]
+                 + drv.RK4_OPS_PER_ENTRY_STEP * (nx - nt) / 4)
+        per_joint = (nt / n) * (drv.RATE_OPS_PER_ENTRY + (drv.RK4_OPS_PER_ENTRY_STEP
+                                                          + drv.BOX_OPS_PER_ENTRY_STEP) / 4)
+        return still + adapting * n * per_joint, still
+    still = ops_of["gates"] + ops_of["rhs_still"] + drv.RK4_OPS_PER_ENTRY_STEP * (nx - nt) / 4
+    full = (ops_of["gates"] + ops_of["rhs"] + drv.RK4_OPS_PER_ENTRY_STEP * nx / 4
+            + ops_of["box_violation"] / 4)
+    return (1 - adapting) * still + adapting * full, still
+
+
+# The operations no implementation of these equations (every stage forming theta's stage
+# values, as RK4 of the closed loop does) can leave out, per evaluation: per membership
+# (x - c)^2 / w and exp (4); the firing strengths' products (one per entry of each partial
+# Kronecker product); per rule phi's m - m m, sqrt and add (4; the fmax of a value >= 0 is
+# not needed) and a multiply-add per dot (2 each, 2n dots); the scalar laws and the plant
+# (as few as the Numba peer's, numba_loop.NUMBA_SCALAR_OPS); the RK4 sums (13 per entry and
+# step) of q, qd, qM, qdM, vartheta. Per adapting joint and theta entry: the raw rate
+# m a - b (v - v0) (4), the test that the entry is inside its box (|v - mid| > half: 3; the
+# projection's factor is then 0), the RK4 sums (13 per step) and the box check's max, min
+# (2 per step).
+MIN_MEMBERSHIP_OPS = 4
+MIN_PHI_OPS_PER_RULE = 4
+MIN_DOT_OPS_PER_RULE = 2
+MIN_RATE_OPS_PER_ENTRY = 4 + 3
+
+
+def minimum_ops(cl, adapting: float, scalar_ops: int) -> float:
+    """Per evaluation, the operations above for this closed loop (labels per input, rules,
+    n, n_x) when a fraction `adapting` of the (evaluation, joint) pairs adapts."""
+    n, rules = cl.config.n, cl.controller.rules
+    counts = [lab.count for lab in cl.config.labels]
+    products = sum(int(np.prod(counts[: k + 1])) for k in range(1, len(counts)))
+    base = (MIN_MEMBERSHIP_OPS * sum(counts) + products
+            + rules * (MIN_PHI_OPS_PER_RULE + 2 * n * MIN_DOT_OPS_PER_RULE) + scalar_ops
+            + drv.RK4_OPS_PER_ENTRY_STEP * (cl.n_x - cl.n_p) / 4)
+    per_joint = (cl.n_p / n) * (MIN_RATE_OPS_PER_ENTRY + (drv.RK4_OPS_PER_ENTRY_STEP
+                                                          + drv.BOX_OPS_PER_ENTRY_STEP) / 4)
+    return base + adapting * n * per_joint
+
+
+def _peak_library():
     flags = tuple(f for f in compile.FAST_FLAGS if f != "-ffp-contract=off") + (
         "-ffp-contract=fast",
     )
-    lib = compile.compile_library(
-        PEAK_SOURCE, "double peak_kernel(long long iters);", name="rmfc_peak", flags=flags
-    ).lib
-    iters = 1 << 16
-    while True:
-        t0 = time.process_time()
-        lib.peak_kernel(iters)
-        dt = time.process_time() - t0
-        if dt > seconds / 3:
-            break
-        iters *= 4
-    best = min(_cpu_time(lambda: lib.peak_kernel(iters)) for _ in range(3))
-    return 2 * 64 * iters / best
+    return compile.compile_library("#include <math.h>\n" + PEAK_SOURCE, PEAK_CDEF,
+                                   name="rmfc_peak", flags=flags)
+
+
+def _calibrated(fn, seconds: float) -> tuple[int, float]:
+    """(count, best CPU time of fn(count) over 3 runs), count grown until a run takes about
+    seconds / 3."""
+    count = 1 << 12
+    while _cpu_time(lambda c=count: fn(c)) < seconds / 3:
+        count *= 4
+    return count, min(_cpu_time(lambda: fn(count)) for _ in range(3))
+
+
+def core_peak(seconds: float = 0.3) -> float:
+    """Floating-point operations per second of one core on PEAK_SOURCE (FMA allowed), the
+    better of its 32- and 64-byte vectors."""
+    lib = _peak_library().lib
+    rates = []
+    for width, kernel in ((32, lib.peak_kernel32), (64, lib.peak_kernel64)):
+        iters, best = _calibrated(kernel, seconds)
+        rates.append(2 * 12 * (width // 8) * iters / best)
+    return max(rates)
+
+
+def sqrt_rate(seconds: float = 0.3, n: int = 625) -> float:
+    """Square roots per second of one core, vectorised, on n doubles in cache (phi's)."""
+    peak = _peak_library()
+    x = np.linspace(0.1, 0.25, n)
+    y = np.empty(n)
+    px, py = (peak.ffi.cast("double*", a.ctypes.data) for a in (x, y))
+    reps, best = _calibrated(lambda r: peak.lib.sqrt_passes(px, py, n, r), seconds)
+    return n * reps / best
 
 
 def matmul_peak(n: int = 768) -> float:
@@ -137,6 +241,9 @@ def _numba_module():
     path = Path(__file__).with_name("numba_loop.py")
     spec = importlib.util.spec_from_file_location("numba_loop", path)
     mod = importlib.util.module_from_spec(spec)
+    # registered, so that Numba's on-disk cache can find the module its functions live in
+    # when it loads them in a later run (else: "No module named '<dynamic>'")
+    sys.modules["numba_loop"] = mod
     spec.loader.exec_module(mod)
     return mod
 
@@ -180,7 +287,9 @@ def main(argv: list[str] | None = None) -> dict:
           f"(4 rhs evaluations per step), records every {every} steps")
     print(f"compiled flags: {' '.join(compile.simulation_flags())}")
     peak1 = core_peak()
-    print(f"one-core peak (generated C kernel, FMA): {peak1 / 1e9:.1f} Gflop/s", flush=True)
+    sqrt1 = sqrt_rate()
+    print(f"one-core peak (generated C kernel, FMA in registers): {peak1 / 1e9:.1f} Gflop/s; "
+          f"vectorised sqrt: {sqrt1 / 1e9:.2f} G/s", flush=True)
 
     regimes = [("dead zone", paper, 2.0), ("adapting", _adapting(paper), 2.0)]
     if not args.no_full:
@@ -201,7 +310,8 @@ def main(argv: list[str] | None = None) -> dict:
               f"relative error {err:.1e}", flush=True)
         if not ops_of:
             ops_of = {k: rhs_operations(getattr(cl, k))[0]
-                      for k in ("rhs", "gates", "rhs_still", "box_violation")}
+                      for k in ("rhs", "gates", "rhs_still", "box_violation", "rule_memberships",
+                                "rhs_sums")}
 
         def run_numpy(h, ncl=ncl):
             return rn.simulate_numpy(ncl, ncl.initial_state(theta0), h, step,
@@ -249,39 +359,58 @@ def main(argv: list[str] | None = None) -> dict:
         steps = round(horizon / step)
         evals = 4 * steps
         frac = active / evals  # evaluations with some joint adapting (Numba's count)
-        nx, nt = cl.n_x, cl.n_x - 4 * config.n - config.n
-        ops_still = ops_of["gates"] + ops_of["rhs_still"] + 13 * (nx - nt) / 4
-        ops_rhs = ops_of["gates"] + ops_of["rhs"] + 13 * nx / 4 + ops_of["box_violation"] / 4
-        ops = (1 - frac) * ops_still + frac * ops_rhs
+        # (evaluation, joint) pairs adapting, Numba's count (the driver's trajectory is the
+        # same up to rounding)
+        joint_frac = loop.joint_evaluations_adapting / (config.n * evals)
+        ops, _ = driver_ops(cl, ops_of, joint_frac)
+        ops_nb = nl.numba_ops(cl.controller.rules, cl.controller.n_theta, cl.n_x, config.n,
+                              joint_frac)
+        ops_min = minimum_ops(cl, joint_frac, nl.NUMBA_SCALAR_OPS)
+        own = {"driver": ops, "numba": ops_nb}
         print("  max |s_i| over the driver's records: "
               + ", ".join(f"{v:.3g} (d0 {d:g})" for v, d in zip(s_max, config.adaptation.d0,
                                                                  strict=True))
-              + f"; evaluations with a joint adapting: {frac:.1%}; operations executed per "
-              f"evaluation {ops:.0f}")
+              + f"; evaluations with a joint adapting: {frac:.1%} (joint evaluations "
+              f"{joint_frac:.1%}); operations per evaluation: driver {ops:.0f}, Numba "
+              f"{ops_nb:.0f}, minimum {ops_min:.0f}")
         print("  max |q - q_driver|: " + ", ".join(f"{k} {v:.1e}" for k, v in dq.items()))
         base = runs["numpy"][2] / runs["numpy"][0] if "numpy" in runs else None
-        rres = {"horizon_s": horizon, "ops_per_eval": ops, "adapting_fraction": frac,
+        # the best any implementation of these operations could do: all of them at the peak
+        numba_rate = 4 * round(runs["numba"][0] / step) / runs["numba"][2]
+        # at least the minimum operations at the peak, and at least phi's square roots at
+        # the sqrt unit's rate (the two overlap at best)
+        sqrts = cl.controller.rules * len({b.mu_start for b in cl.rule_blocks} or {0})
+        t_min = max(ops_min / peak1, sqrts / sqrt1)
+        best_ratio = 1 / (t_min * numba_rate)  # Numba's time over that time
+        rres = {"horizon_s": horizon, "ops_per_eval": ops, "numba_ops_per_eval": ops_nb,
+                "min_ops_per_eval": ops_min, "adapting_fraction": frac,
+                "adapting_joint_fraction": joint_frac, "best_possible_numba_over_c": best_ratio,
                 "max_dq_vs_driver": dq, "s_max": list(s_max)}
         for name, (h, wall, cpu, _) in runs.items():
             rate = 4 * round(h / step) / cpu
-            flops = rate * ops
-            row = (regime, name, h, wall, cpu, rate, ops, peak1 / flops,
-                   None if base is None else base / (cpu / h))
+            mine = own.get(name, ops)
+            row = (regime, name, h, wall, cpu, rate, mine, peak1 / (rate * mine),
+                   None if base is None else base / (cpu / h), name in own)
             rows.append(row)
             rres[name] = {"simulated_s": h, "wall_s": wall, "cpu_s": cpu, "evals_per_s": rate,
-                          "x_from_peak": peak1 / flops}
+                          "x_from_peak": peak1 / (rate * mine)}
         rres["driver_over_numba_cpu"] = runs["driver"][2] / runs["numba"][2]
+        print(f"  per evaluation: Numba takes {1e6 / numba_rate:.2f} us (its {ops_nb:.0f} "
+              f"operations at peak: {ops_nb / peak1 * 1e6:.2f} us); the minimum {ops_min:.0f} "
+              f"operations at peak {ops_min / peak1 * 1e6:.2f} us, phi's {sqrts} square roots "
+              f"{sqrts / sqrt1 * 1e6:.2f} us: no C driver can be more than {best_ratio:.1f}x "
+              f"faster than Numba here")
         result["regimes"][regime] = rres
 
     print()
     print("| regime | backend | simulated (s) | wall (s) | CPU (s) | rhs evals/s (CPU) | "
-          "ops executed/eval (driver's) | x from one-core peak | speed-up vs NumPy |")
+          "ops executed/eval | x from one-core peak | speed-up vs NumPy |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for regime, name, h, wall, cpu, rate, ops, xpeak, speed in rows:
+    for regime, name, h, wall, cpu, rate, ops, xpeak, speed, counted in rows:
         sp = "-" if speed is None else f"{speed:.0f}x"
-        # NumPy and Numba execute other operations: the driver's count over their time,
-        # for comparison only
-        xp = f"({xpeak:.1f}x)" if name in ("numpy", "numba") else f"{xpeak:.1f}x"
+        # driver and Numba: their own counts; NumPy, the VM and the integrator execute other
+        # operations: the driver's count over their time, in parentheses, for comparison
+        xp = f"{xpeak:.1f}x" if counted else f"({xpeak:.1f}x)"
         print(f"| {regime} | {name} | {h:g} | {wall:.2f} | {cpu:.2f} | {rate:.3g} | {ops:.0f} | "
               f"{xp} | {sp} |")
     print()
@@ -290,8 +419,13 @@ def main(argv: list[str] | None = None) -> dict:
         + " (target <= 0.5)")
     print(f"operations per evaluation (SX expansion): rhs {ops_of['rhs']}, gates "
           f"{ops_of['gates']}, rhs_still {ops_of['rhs_still']}, box_violation "
-          f"{ops_of['box_violation']} (per step that moved theta); one-core peak "
-          f"{peak1 / 1e9:.1f} Gflop/s")
+          f"{ops_of['box_violation']} (per step that moved theta), rule_memberships "
+          f"{ops_of['rule_memberships']}, rhs_sums {ops_of['rhs_sums']} (the split driver's, "
+          f"plus its C loops: driver.*_OPS_*); one-core peak {peak1 / 1e9:.1f} Gflop/s")
+    print("best possible Numba CPU / C CPU (minimum operations at the peak, phi's sqrt at its "
+          "rate): " + ", ".join(
+        f"{k} {v['best_possible_numba_over_c']:.2f}" for k, v in result["regimes"].items())
+        + " (the target needs >= 2)")
     ok = all(v["max_dq_vs_driver"].get(k, 0.0) <= AGREE_COMPILED
              for v in result["regimes"].values() for k in ("vm", "integrator"))
     ok = ok and all(v["max_dq_vs_driver"].get(k, 0.0)
@@ -301,7 +435,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"<= {AGREE_COMPILED:g} for vm, integrator; <= {AGREE_NUMPY:g} for numpy, numba, or "
           f"10 times the driver's own 1-ulp sensitivity over the full run; "
           f"Numba rhs <= {RHS_NUMBA:g} relative: {rhs_err:.1e})")
-    result.update({"step_s": step, "core_peak_flops": peak1, "ops": ops_of,
+    result.update({"step_s": step, "core_peak_flops": peak1, "sqrt_per_s": sqrt1, "ops": ops_of,
                    "numba_rhs_rel_err": rhs_err, "agree": ok})
     print(json.dumps(result))
     return result

@@ -100,10 +100,12 @@ class NumbaLoop:
         out = np.empty((rows, RECORD_WIDTH))
         work = np.zeros((4, self.n_x))
         box = np.zeros(1)
-        active = drive_nb(x, step, steps, every, out, box, work, self.anchor, self.cen,
-                          self.inv_w, self.jp, self.sc, self.vgain, self.tamp, self.arm,
-                          self.mu, self.aux, self.flags)
-        return out, x, float(box[0]), int(active)
+        counts = np.zeros(2, dtype=np.int64)
+        drive_nb(x, step, steps, every, out, box, work, self.anchor, self.cen, self.inv_w,
+                 self.jp, self.sc, self.vgain, self.tamp, self.arm, self.mu, self.aux,
+                 self.flags, counts)
+        self.joint_evaluations_adapting = int(counts[1])
+        return out, x, float(box[0]), int(counts[0])
 
 
 @njit(cache=True, fastmath=True)
@@ -238,10 +240,10 @@ def _record(row, x, aux):
 
 @njit(cache=True, fastmath=True)
 def drive_nb(x, h, steps, every, rec, box, work, anchor, cen, inv_w, jp, sc, vgain, tamp, arm,
-             mu, aux, flags):
+             mu, aux, flags, counts):
     """Classical RK4, x in place; the theta span of joint i is skipped in a stage's passes
-    while flags[i] = 0 (the driver's `sync`/`live` bookkeeping). Returns the number of
-    evaluations in which some joint adapted."""
+    while flags[i] = 0 (the driver's `sync`/`live` bookkeeping). counts[0] += evaluations
+    in which some joint adapted, counts[1] += (evaluation, joint) pairs adapting."""
     nr = 625
     nt = 2 * nr + 1
     nx = x.size
@@ -251,7 +253,6 @@ def drive_nb(x, h, steps, every, rec, box, work, anchor, cen, inv_w, jp, sc, vga
     sync = np.zeros(2, dtype=np.int64)
     rest_hi = nx - 2  # vartheta (last 2) is not gated: its derivative is always written
     n_rec = 0
-    n_active = 0
     half = 0.5 * h
     sixth = h / 6.0
     box[0] = max(box[0], _box(x, jp))
@@ -270,7 +271,8 @@ def drive_nb(x, h, steps, every, rec, box, work, anchor, cen, inv_w, jp, sc, vga
             rhs_nb(src, ts, nz, anchor, cen, inv_w, jp, sc, vgain, tamp, arm, tgt, mu, aux,
                    flags)
             if flags[0] or flags[1]:
-                n_active += 1
+                counts[0] += 1
+            counts[1] += flags[0] + flags[1]
             cst = half if stage < 2 else h
             # the ungated entries: 0:8 and the two vartheta
             for seg in range(2):
@@ -328,7 +330,28 @@ def drive_nb(x, h, steps, every, rec, box, work, anchor, cen, inv_w, jp, sc, vga
         t = steps * h
         rhs_nb(x, t, nz, anchor, cen, inv_w, jp, sc, vgain, tamp, arm, scratch, mu, aux, flags)
         _record(rec[n_rec], x, aux)
-    return n_active
+
+
+# Operations of one rhs_nb evaluation, counted from its loop bodies (each +, -, *, /, compare,
+# min, max, sqrt, exp, sin, cos, tanh is one), and of drive_nb's passes:
+NUMBA_MEMBERSHIP_OPS = 4 * 5 * 4  # 4 inputs x 5 labels: -d, * d, * 1/w, exp
+NUMBA_FIRING_OPS = 25 + 125 + 625  # the products of the four-deep nest
+NUMBA_SUM_OPS_PER_RULE = 4 + 8  # phi: m (1 - m) (2), sqrt, + ; four dots: * and + each
+NUMBA_SCALAR_OPS = 110  # ell, s, varphi, tau, Delta and the plant (Cramer) for both joints
+NUMBA_RATE_OPS_PER_ENTRY = 12  # raw (5), dist (3: compare, -, max), 1 - min(1, dist/eps), *
+NUMBA_RK4_OPS_PER_ENTRY_STEP = 13  # 2 + (2 + 2) + (2 + 2) + 3 over the four stages
+NUMBA_BOX_OPS_PER_ENTRY_STEP = 4  # two differences and two max per entry of theta
+
+
+def numba_ops(rules: int, n_theta: int, n_x: int, n: int, adapting: float) -> float:
+    """Operations drive_nb executes per evaluation, from the counts above, when a fraction
+    `adapting` of the (evaluation, joint) pairs adapts (its theta span runs the rate, RK4 and
+    box passes; the other spans are skipped)."""
+    base = (NUMBA_MEMBERSHIP_OPS + NUMBA_FIRING_OPS + NUMBA_SUM_OPS_PER_RULE * rules
+            + NUMBA_SCALAR_OPS + NUMBA_RK4_OPS_PER_ENTRY_STEP * (n_x - n * n_theta) / 4)
+    per_joint = n_theta * (NUMBA_RATE_OPS_PER_ENTRY
+                           + (NUMBA_RK4_OPS_PER_ENTRY_STEP + NUMBA_BOX_OPS_PER_ENTRY_STEP) / 4)
+    return base + adapting * n * per_joint
 
 
 def check_rhs(loop: NumbaLoop, plant, theta0, trials: int = 200, seed: int = 0) -> float:

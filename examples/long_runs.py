@@ -50,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variant", choices=sorted(VARIANTS), default="leak+floor")
     parser.add_argument("--horizon", type=float, default=300.0, help="s (default 300)")
     parser.add_argument("--theta0", choices=("nominal", "random"), default="nominal")
+    parser.add_argument("--sliding-time", type=float, default=None,
+                        help="s (default: the noisy sensors' 3 ms; 0: deadbeat, the step "
+                             "the doc's single-mechanism runs used)")
     parser.add_argument("--window", type=float, default=100.0,
                         help="s, the reporting window (default 100, as the doc's tables)")
     args = parser.parse_args(argv)
@@ -59,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--window: {args.window} s must be in [1, --horizon] s")
     e = presets.sampled_experiment(derive.paper_arm(nominal=True), controller="casadi",
                                    rule_base="grid", theta0=args.theta0, noise=True,
-                                   horizon=args.horizon, discretisation="implicit", seed=0)
+                                   horizon=args.horizon, discretisation="implicit", seed=0,
+                                   sliding_time=args.sliding_time)
     ad = replace(e.config.adaptation, **VARIANTS[args.variant])
     e = replace(e, config=replace(e.config, adaptation=ad))
     start = time.perf_counter()

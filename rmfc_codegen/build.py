@@ -10,8 +10,10 @@ C is loops over N and its size does not grow with N; a joint inside its dead zon
 rule-level adaptation behind a short-circuiting switch). The closed loop is built twice:
 for CasADi's VM, and for generated C with the rule sums in one fused pass
 (`rmfc_codegen.rule_sums.ordered_sums`); both perform the same floating-point operations in
-the same order, so they give the same bits. The names of those modules are re-exported
-here (`__all__`).
+the same order, so they give the same bits. A third formulation splits it for the generated
+driver (`ClosedLoop.rule_memberships`, `rhs_sums`, `rule_blocks`), which forms the firing
+strengths, the rule sums and the rule-level adaptation in C. The names of those modules
+are re-exported here (`__all__`).
 
 Layout (joint-major): theta = [theta_1; ..; theta_n], theta_i = [beta_i (N); omega_i (N+1)];
 closed-loop state x = [q; qd; qM; qdM; theta; vartheta] (n_x = 4n + n(2N+1) + n).
@@ -32,13 +34,15 @@ from rmfc_codegen.config import RMFCConfig, validate_config
 from rmfc_codegen.controller import (
     ControllerTerms,
     GatedRules,
+    RuleBlock,
     ThetaLayout,
     adaptation_law,
     box_violation,
     controller_terms,
     dead_zone_gates,
+    distinct_firing,
 )
-from rmfc_codegen.fuzzy import RuleBase, rule_base
+from rmfc_codegen.fuzzy import RuleBase, membership, rule_base
 from rmfc_codegen.laws import (
     adaptation_gains,
     box_distance,
@@ -72,11 +76,13 @@ __all__ = [
     # rmfc_codegen.controller
     "ControllerTerms",
     "GatedRules",
+    "RuleBlock",
     "ThetaLayout",
     "adaptation_law",
     "box_violation",
     "controller_terms",
     "dead_zone_gates",
+    "distinct_firing",
     # rmfc_codegen.laws
     "adaptation_gains",
     "box_distance",
@@ -232,6 +238,17 @@ class ClosedLoop:
     # all the driver needs while every gate is 0 (the spans' derivatives are 0 then), for
     # none of the adaptation's vector passes.
     rhs_still: ca.Function | None = None
+    # The closed loop split for the generated driver, which forms the rule sums and the
+    # rule-level adaptation itself (in C, one loop each; `rmfc_codegen.driver`):
+    # rule_memberships(x, t, noise, p) -> the membership degrees of every input a rule reads
+    # (eq. 4), stacked (the driver forms the firing strengths from them);
+    # rhs_sums(x, t, noise, p, sums) -> [xdot outside the gated spans (as rhs_still);
+    # per joint (a_beta, b_beta, a_omega, b_omega) (`laws.adaptation_gains`); the gates],
+    # sums = [beta_i . mu_i (n); omega_i[:N] . mu_i (n); phi_i (n)]; one `RuleBlock` per
+    # joint says where its rules sit.
+    rule_memberships: ca.Function | None = None
+    rhs_sums: ca.Function | None = None
+    rule_blocks: tuple[RuleBlock, ...] = ()
 
 
 def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
@@ -254,6 +271,7 @@ def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
     (rhs, outputs, bv_fn, _, _), (rhs_c, outputs_c, _, gates, still) = (
         _loop_functions(config, controller, accel, sl, fused, gated) for fused in (False, True)
     )
+    memberships, rhs_sums, blocks = _split_functions(config, controller, accel, sl)
     return ClosedLoop(
         controller=controller,
         config=config,
@@ -268,6 +286,9 @@ def build_closed_loop(config: RMFCConfig, plant: object) -> ClosedLoop:
         gates=gates,
         gated=gated,
         rhs_still=still,
+        rule_memberships=memberships,
+        rhs_sums=rhs_sums,
+        rule_blocks=blocks,
     )
 
 
@@ -330,6 +351,57 @@ def _loop_functions(
         names_in, ["xdot_rest"],
     )
     return rhs, outputs, bv_fn, gates, still
+
+
+def _split_functions(
+    config: RMFCConfig, controller: Controller, accel: PlantFn, sl: dict[str, slice]
+) -> tuple[ca.Function, ca.Function, tuple[RuleBlock, ...]]:
+    """(rule_memberships, rhs_sums, rule blocks) of `ClosedLoop`: the closed loop with its
+    rule sums as an input and without the firing strengths and the rule-level adaptation,
+    for the generated driver. Given the same sums, rhs_sums performs rhs_still's operations
+    (the same laws, same order); the memberships are `fuzzy.firing_strengths`' own."""
+    n, rules, n_theta = config.n, controller.rules, controller.n_theta
+    ad = config.adaptation
+    x = ca.MX.sym("x", sl["vartheta"].stop)
+    t = ca.MX.sym("t")
+    noise = ca.MX.sym("noise", 2 * n)
+    theta0 = ca.MX.sym("p", n * n_theta)
+    sums = ca.MX.sym("sums", 3 * n)
+    q, qd, qm, qdm = (x[sl[k]] for k in ("q", "qd", "qM", "qdM"))
+    theta, vartheta = x[sl["theta"]], x[sl["vartheta"]]
+    xbar = ca.vertcat(q, qd) + noise
+    terms = controller_terms(xbar, qm, qdm, theta, vartheta, t, config, controller.rule_base,
+                             controller.P, sums=sums)
+    distinct, which = distinct_firing(terms.mu)
+    names_in = ["x", "t", "noise", "p"]
+    base = controller.rule_base
+    read = sorted({k for inputs in base.inputs for k in inputs})
+    counts = [config.labels[k].count for k in read]
+    at = {k: sum(counts[:j]) for j, k in enumerate(read)}
+    memberships = ca.Function(
+        "rule_memberships", [x, t, noise, theta0],
+        [ca.vertcat(*[membership(xbar[k], config.labels[k]) for k in read])], names_in,
+        ["memberships"])
+    # only vartheta_dot of the adaptation law is used: theta_dot's nodes are pruned
+    _, vartheta_dot = adaptation_law(terms, vartheta, theta0, terms.tau, ad, n, rules)
+    gates = dead_zone_gates(terms, ad, n)
+    gains = [g for i in range(n)
+             for g in adaptation_gains(gates[i], terms.s[i], terms.tau[i], ad, i)]
+    qdd = accel(q, qd, terms.tau + disturbance(qd, t, config.disturbance, n), t)
+    _, qddm = reference_model(qm, qdm, t, config.reference)
+    rest = ca.vertcat(qd, qdd, qdm, qddm, vartheta_dot, *gains, *gates)
+    rhs_sums = ca.Function("rhs_sums", [x, t, noise, theta0, sums], [rest],
+                           names_in + ["sums"], ["rest"])
+    mu_start = [sum(m.numel() for m in distinct[:j]) for j in range(len(distinct))]
+    blocks = tuple(
+        RuleBlock(joint=i, theta_start=sl["theta"].start + i * n_theta, p_start=i * n_theta,
+                  rules=rules, mu_start=mu_start[which[i]], beta_box=parameter_boxes(ad, i)[0],
+                  omega_box=parameter_boxes(ad, i)[1], eps_theta=ad.eps_theta,
+                  vartheta_box=(-ad.vartheta_max[i], ad.vartheta_max[i]),
+                  memberships=tuple((at[k], config.labels[k].count) for k in base.inputs[i]))
+        for i in range(n)
+    )
+    return memberships, rhs_sums, blocks
 
 
 def _state_slices(n: int, n_theta: int) -> dict[str, slice]:

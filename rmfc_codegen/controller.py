@@ -72,6 +72,45 @@ class ThetaLayout:
         return theta[start : start + self.rules + 1]
 
 
+@dataclass(frozen=True)
+class RuleBlock:
+    """Joint i's rule-level adaptation as the generated driver runs it in C (eqs. 24-27):
+    theta_dot of beta_i (N entries, m = mu_i) and omega_i (N + 1, m = [mu_i; 1]) is
+    `laws.parameter_derivative` entry by entry, with the scalar gains of `rhs_sums`.
+
+    theta_start: x index of beta_i[0] (omega_i follows at + rules); p_start: the same in
+    p = theta0; mu_start: where the driver keeps mu_i (the distinct firing-strength vectors,
+    stacked). The three boxes are those of `box_violation`, which the driver evaluates in C
+    from them."""
+
+    joint: int
+    theta_start: int
+    p_start: int
+    rules: int
+    mu_start: int
+    beta_box: tuple[float, float]
+    omega_box: tuple[float, float]
+    eps_theta: float
+    vartheta_box: tuple[float, float] = (-np.inf, np.inf)  # joint i's M_vartheta
+    # (offset, count) in `rule_memberships`' output of the membership vector of each input
+    # joint i reads, first input slowest (`fuzzy.firing_strengths`' order)
+    memberships: tuple[tuple[int, int], ...] = ()
+
+
+def distinct_firing(mu: list[ca.MX]) -> tuple[list[ca.MX], list[int]]:
+    """(the distinct firing-strength vectors, by identity; for each joint the index of its
+    own among them): the grid's one shared mu, or one per joint."""
+    distinct: list[ca.MX] = []
+    index = []
+    for m in mu:
+        j = next((k for k, u in enumerate(distinct) if u is m), None)
+        if j is None:
+            distinct.append(m)
+            j = len(distinct) - 1
+        index.append(j)
+    return distinct, index
+
+
 def dead_zone_gates(terms: ControllerTerms, ad: Adaptation, n: int) -> list[ca.MX]:
     """`dead_zone` of each joint's s_i (eqs. 24, 26): the factor of both adaptation
     derivatives of joint i, so where it is 0 joint i's theta and vartheta stand still."""
@@ -90,13 +129,16 @@ def controller_terms(
     lyap: np.ndarray,
     *,
     fused_sums: bool = False,
+    sums: ca.MX | None = None,
 ) -> ControllerTerms:
     """Firing strengths, phi, s, varphi, ell, fhat, ghat and tau (eqs. 13-15, spec Section 3).
 
     fused_sums: the rule sums (fhat, ghat, phi) as one `ordered_sums` pass instead of one
     dot / 1-norm each: the same bits and ~1 us faster per compiled rhs, but in CasADi's VM,
     which interprets the kernel's SX instructions one by one, a simulation takes twice as
-    long; so the closed loop uses it only for generated C (`ClosedLoop.rhs_codegen`)."""
+    long; so the closed loop uses it only for generated C (`ClosedLoop.rhs_codegen`).
+    sums: the rule sums given instead, a 3n-vector [beta_i . mu_i (n); omega_i[:N] . mu_i
+    (n); phi_i (n)] (`RULE_SUMS` layout; the generated driver forms them in C, `rhs_sums`)."""
     n = config.n
     lay = ThetaLayout(n, base.rules())
     qbar, qdbar = xbar[:n], xbar[n:]
@@ -112,10 +154,15 @@ def controller_terms(
     first = [next(j for j in range(i + 1) if summands[j] is summands[i]) for i in range(n)]
     distinct = sorted(set(first))
     pairs += [(summands[j], None) for j in distinct]
-    sums = ordered_sums(pairs, rules) if fused_sums else [rule_sum(x, y) for x, y in pairs]
-    fhat = ca.vertcat(*sums[:n])
-    ghat = ca.vertcat(*[sums[n + i] + omega[i][rules] for i in range(n)])
-    phi = ca.vertcat(*[sums[2 * n + distinct.index(first[i])] for i in range(n)])
+    if sums is not None:
+        fhat = sums[:n]
+        ghat = sums[n : 2 * n] + ca.vertcat(*[omega[i][rules] for i in range(n)])
+        phi = sums[2 * n : 3 * n]
+    else:
+        got = ordered_sums(pairs, rules) if fused_sums else [rule_sum(x, y) for x, y in pairs]
+        fhat = ca.vertcat(*got[:n])
+        ghat = ca.vertcat(*[got[n + i] + omega[i][rules] for i in range(n)])
+        phi = ca.vertcat(*[got[2 * n + distinct.index(first[i])] for i in range(n)])
     s = sliding_variable(qbar - qm, qdbar - qdm, lyap)
     varphi = ca.tanh(s * phi / config.adaptation.eps)
     ell = synthesis_input(qbar, qdbar, t, config.reference)

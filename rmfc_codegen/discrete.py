@@ -42,6 +42,18 @@ DISCRETISATIONS = ("implicit", "explicit")
 # (nominal-noise, 2-10 s RMS 0.0038 / 0.0036 rad against 0.0155 / 0.0161 at 1;
 # docs/discrete-rmfc.md), and clean runs are the same to 1e-4 rad.
 DISTURBANCE_GAIN = 0.3
+# Noisy sensors: the implicit robust term then removes the predicted sliding error s~ over
+# NOISY_SLIDING_TIME s instead of in one sample (deadbeat; `sliding_samples`). In the
+# boundary layer the applied term is s~ / kappa, so measurement noise in s~ reaches tau at
+# a gain 1 / (rho Ts); spreading the removal over m = sliding time / Ts samples divides that
+# gain by m, independent of the rate. With the paper's noise at 1 kHz (m = 3, seed 0,
+# random-noise) tau's total variation is 7.3e4 / 1.8e4 N m/s against 2.2e5 / 6.5e4
+# deadbeat and 1.1e6 / 2.9e5 explicit. It slows the robust term too, which costs where
+# ghat overestimates g (ur5_like, clean: joint 6's second-half RMS 0.034 rad deadbeat,
+# 0.32 at 3 ms), so it is the design for noisy sensors only: `rmfc sampled --noise` takes
+# it, `rmfc export-c --sliding-time` (default 0: deadbeat) and `--sliding-time` of `rmfc
+# sampled` set it (docs/discrete-rmfc.md, "Noise").
+NOISY_SLIDING_TIME = 3e-3
 # Where `coupling_factor` looks for the design model's largest coupling: the reference path
 # over its first DESIGN_SPAN s (the span of the nominal fit's training points, Remark 4) at
 # DESIGN_PERIOD.
@@ -300,12 +312,19 @@ def implicit_varphi(controller: object, ts: float, s: ca.MX, phi: ca.MX, e_pos: 
     return ca.tanh(s_next * slope), [delta, s_next]
 
 
-def lag_factor(delay: int, filter_samples: float) -> float:
-    """How much more the implicit step assumes its robust term moves s_i when the loop lags:
-    1 + 2 delay + filter_samples. The deadbeat fraction a of x_{k+1} = x_k - a x_{k-d} is
-    stable only for a < 2 sin(pi / (2 (2d + 1))) (1 at d = 1), so a delay of d samples takes
-    a = 1 / (1 + 2d); the velocity filter's time constant (in samples) lags qd likewise.
-    Measured at 1 kHz (nominal-clean): delay 1 with 3: 10-20 s RMS 0.0002 / 0.0005 rad
-    (0.15 / 0.20 with 1); 65 536 counts and T_f = 2 ms with 3: 0.0023 / 0.0031 (0.048 /
-    0.135 with 1)."""
-    return 1.0 + 2.0 * delay + filter_samples
+def sliding_samples(sliding_time: float, sample_time: float) -> float:
+    """m = max(1, sliding_time / Ts): the samples over which the implicit robust term
+    removes the predicted sliding error (1: deadbeat, also whenever Ts >= sliding_time)."""
+    return max(1.0, sliding_time / sample_time)
+
+
+def lag_factor(delay: int, filter_samples: float, sliding: float = 1.0) -> float:
+    """How much more the implicit step assumes its robust term moves s_i than one sample of
+    it does: m + 2 delay + filter_samples, m = `sliding` (`sliding_samples`, 1: deadbeat).
+    The deadbeat fraction a of x_{k+1} = x_k - a x_{k-d} is stable only for
+    a < 2 sin(pi / (2 (2d + 1))) (1 at d = 1), so a delay of d samples takes
+    a = 1 / (m + 2d) <= 1 / (1 + 2d); the velocity filter's time constant (in samples) lags
+    qd likewise. Measured at 1 kHz (nominal-clean, m = 1): delay 1 with 3: 10-20 s RMS
+    0.0002 / 0.0005 rad (0.15 / 0.20 with 1); 65 536 counts and T_f = 2 ms with 3: 0.0023 /
+    0.0031 (0.048 / 0.135 with 1)."""
+    return sliding + 2.0 * delay + filter_samples

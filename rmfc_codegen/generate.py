@@ -16,13 +16,16 @@ What is generated (every name carries the prefix, default "rmfc"):
 - `<p>_rhs_dae(t, x, z, p, u) -> (ode, alg, quad, zero)`: rhs in the signature of a CasADi
   integrator's DAE (`dae_function`), for the "integrator" backend.
 - with the closed loop's dead-zone gates (`build.ClosedLoop.gates`): `<p>_gates(x, t, noise,
-  p) -> gate per joint` and `<p>_rhs_still(x, t, noise, p) -> xdot outside the gated spans`,
-  which the driver calls instead of rhs while every gate is 0.
+  p) -> gate per joint` and `<p>_rhs_still(x, t, noise, p) -> xdot outside the gated spans`;
+  with its split for the driver (`rule_blocks`): `<p>_rule_memberships(x, t, noise, p) ->
+  membership degrees` and `<p>_rhs_sums(x, t, noise, p, sums) -> [xdot outside the gated spans;
+  gains; gates]`.
 - `<p>_drive(...)`: classical RK4 over many steps in C (no Python per step), noise held per
   noise period, decimated records [q, qd, qM, qdM, vartheta, tau, ghat] and the largest box
-  violation over every step (`driver_source` documents the arguments). Its arithmetic is the
-  VM backend's, operation for operation (simulate.rk4_step), so the two agree bit for bit;
-  with gates it leaves out only additions of exact zeros (spans a dead zone holds still).
+  violation over every step (`driver_source` documents the arguments). Its RK4 sums are the
+  VM backend's (simulate.rk4_step); it skips spans a dead zone holds still, and with the
+  split forms the rule sums in lanes and the rule-level adaptation in C (`rmfc_codegen.driver`:
+  the VM's values to rounding; without the split, bit for bit).
 
 The rule layer stays vectorised loops (the build stage forms it as MX Kronecker products), so
 the source size does not grow with N (`shared/codegen-facts.md`). The text is a pure function
@@ -79,6 +82,7 @@ __all__ = [
     "generate_functions",
     "layout_of",
     "renamed",
+    "rule_blocks",
     "tau_ghat_function",
     # rmfc_codegen.c_model
     "GENERATOR_VERSION",
@@ -259,6 +263,28 @@ def gated_spans(closed_loop: object, n_x: int) -> tuple[tuple[int, int], ...]:
     return spans
 
 
+def rule_blocks(closed_loop: object, lay: Layout) -> tuple:
+    """The closed loop's `rule_blocks` (`build.RuleBlock`, one per gated span) if it offers
+    the driver's split (`rule_memberships`, `rhs_sums`) and gates, checked against the
+    spans; else () (the driver then calls rhs / rhs_still)."""
+    blocks = tuple(getattr(closed_loop, "rule_blocks", ()) or ())
+    mu_fn = getattr(closed_loop, "rule_memberships", None)
+    sums_fn = getattr(closed_loop, "rhs_sums", None)
+    if not (blocks and lay.gated and isinstance(mu_fn, ca.Function)
+            and isinstance(sums_fn, ca.Function)):
+        return ()
+    n_rest = lay.n_x - sum(b - a for a, b in lay.gated)
+    if len(blocks) != len(lay.gated) or any(
+            (blk.theta_start, blk.theta_start + 2 * blk.rules + 1) != span
+            for blk, span in zip(blocks, lay.gated, strict=True)):
+        raise GenerateError(f"rule blocks must tile the gated spans {lay.gated}")
+    if sums_fn.n_in() != 5 or sums_fn.nnz_in(4) != 3 * lay.n or (
+            sums_fn.nnz_out(0) != n_rest + 5 * lay.n):
+        raise GenerateError(f"rhs_sums must take (x, t, noise, p, sums[{3 * lay.n}]) and give "
+                            f"{n_rest + 5 * lay.n} entries; has {sums_fn}")
+    return blocks
+
+
 def _for_codegen(closed_loop: object, key: str) -> ca.Function:
     """closed_loop.<key>, or its formulation for generated C where the closed loop has one
     (`build.ClosedLoop.rhs_codegen`: same inputs, outputs and bits, faster C)."""
@@ -280,6 +306,10 @@ def closed_loop_functions(closed_loop: object, options: GenerateOptions) -> dict
     if lay.gated:
         funcs["gates"] = renamed(closed_loop.gates, f"{p}_gates")
         funcs["rhs_still"] = renamed(closed_loop.rhs_still, f"{p}_rhs_still")
+        if rule_blocks(closed_loop, lay):
+            funcs["rule_memberships"] = renamed(closed_loop.rule_memberships,
+                                                f"{p}_rule_memberships")
+            funcs["rhs_sums"] = renamed(closed_loop.rhs_sums, f"{p}_rhs_sums")
     controller = getattr(closed_loop, "controller", None)
     if controller is not None:
         period = options.sample_period
@@ -293,17 +323,22 @@ def closed_loop_functions(closed_loop: object, options: GenerateOptions) -> dict
 
 
 def generate_functions(
-    functions: Mapping[str, ca.Function], lay: Layout, options: GenerateOptions
+    functions: Mapping[str, ca.Function],
+    lay: Layout,
+    options: GenerateOptions,
+    blocks: tuple = (),
 ) -> GeneratedModel:
     """Generate C for already-named Functions (keys: "rhs", "outputs", "box", optional
     "tau_ghat" (the driver's records then call it instead of outputs), "control",
-    "controller_step") plus the driver."""
+    "controller_step", "gates", "rhs_still", and with `blocks` (`rule_blocks`)
+    "rule_memberships" and "rhs_sums") plus the driver."""
     lay = replace(lay, box_reads=dependency_span(functions["box"], lay.n_x))
     body = casadi_source(functions, options)
     sizes = work_sizes(body)
     specs = {k: with_c_work(function_spec(f), sizes) for k, f in functions.items()}
     text = (
-        banner(options.prefix, lay, specs) + body + driver_source(options.prefix, specs, lay)
+        banner(options.prefix, lay, specs) + body
+        + driver_source(options.prefix, specs, lay, blocks if "rhs_sums" in specs else ())
     )
     return GeneratedModel(
         prefix=options.prefix,
@@ -322,4 +357,5 @@ def generate(closed_loop: object, options: GenerateOptions | None = None) -> Gen
     if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", options.prefix):
         raise GenerateError(f"prefix {options.prefix!r} must be a C identifier")
     lay = layout_of(closed_loop)
-    return generate_functions(closed_loop_functions(closed_loop, options), lay, options)
+    return generate_functions(closed_loop_functions(closed_loop, options), lay, options,
+                              rule_blocks(closed_loop, lay))

@@ -68,9 +68,9 @@ class Trajectory:
     box_violation_max: float
     theta_final: np.ndarray  # (n(2N+1),)
     x_final: np.ndarray  # (n_x,)
-    # with tau's statistics (method "ros2", or tau_stats; else None): tau of eq. 15 over
-    # each output period [t_k, t_k+1) from every step's start, (K-1 x n): its mean, min and
-    # max; its total variation over the run (n,); with tau_every_step, tau at every step
+    # with tau's statistics (method "ros2" or "etd2", or tau_stats; else None): tau of eq. 15
+    # over each output period [t_k, t_k+1) from every step's start, (K-1 x n): its mean, min
+    # and max; its total variation over the run (n,); with tau_every_step, tau at every step
     # (steps x n)
     tau_mean: np.ndarray | None = None
     tau_min: np.ndarray | None = None
@@ -195,10 +195,11 @@ BACKENDS: dict[str, Callable[[ClosedLoop, Plan, bool], tuple[np.ndarray, np.ndar
     "integrator": run_integrator,
     "driver": run_driver,
 }
-# Integration methods: classical RK4 (every backend above) and ROS2, linearly implicit in the
-# stiff tanh layer (rmfc_codegen.stiff: "vm", or its own compiled loop for "driver").
-METHODS = ("rk4", "ros2")
-_ROS2_BACKENDS = {"vm": stiff.run_vm, "driver": stiff.run_compiled}
+# Integration methods: classical RK4 (every backend above); ROS2, linearly implicit in the
+# stiff tanh layer, and ETD2, exponential in it (rmfc_codegen.stiff: "vm", or each its own
+# compiled loop for "driver").
+METHODS = ("rk4", *stiff.METHODS)
+_STIFF_BACKENDS = {"vm": stiff.run_vm, "driver": stiff.run_compiled}
 
 
 def simulate(
@@ -226,10 +227,11 @@ def simulate(
     (a whole multiple of step); default: drawn from config.noise (seeded) when noise is
     enabled, zeros otherwise. theta0: the sigma-modification's anchor (rhs input p); default
     the theta part of x0. t0: start time (to continue a run from its x_final).
-    method: one of METHODS; "ros2" needs the closed loop's `plant` (its d qdd / d tau enters
-    the stiff Jacobian) and always fills the Trajectory's tau statistics (tau_mean, tau_min,
-    tau_max, tau_tv; tau_steps with `tau_every_step`); "rk4" fills them with `tau_stats` or
-    `tau_every_step` on backend "driver" (one more [tau; ghat] evaluation per step). label:
+    method: one of METHODS; "ros2" and "etd2" need the closed loop's `plant` (its
+    d qdd / d tau enters the stiff Jacobian) and always fill the Trajectory's tau statistics
+    (tau_mean, tau_min, tau_max, tau_tv; tau_steps with `tau_every_step`); "rk4" fills them
+    with `tau_stats` or `tau_every_step` on backend "driver" (one more [tau; ghat] evaluation
+    per step). label:
     the run's name on the progress bar. Raises ValueError naming the bad argument.
     """
     if backend not in BACKENDS:
@@ -240,11 +242,11 @@ def simulate(
     plan = replace(make_plan(cl, x0, horizon, step, noise_samples, theta0, output_every, t0),
                    label=label)
     run = None
-    if method == "ros2":
-        if backend not in _ROS2_BACKENDS or plant is None:
-            raise ValueError(f"method = 'ros2' needs backend in {sorted(_ROS2_BACKENDS)} "
+    if method in stiff.METHODS:
+        if backend not in _STIFF_BACKENDS or plant is None:
+            raise ValueError(f"method = {method!r} needs backend in {sorted(_STIFF_BACKENDS)} "
                              f"(got {backend!r}) and the plant (got {plant!r})")
-        run = _ROS2_BACKENDS[backend](cl, plant, plan, tau_every_step)
+        run = _STIFF_BACKENDS[backend](cl, plant, plan, tau_every_step, method=method)
     elif tau_stats or tau_every_step:
         if backend != "driver":
             raise ValueError(f"tau_stats with method 'rk4' needs backend 'driver' "

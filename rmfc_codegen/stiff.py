@@ -27,10 +27,13 @@ trapezoidal rule, x + h/2 (f0 + f1)) and each stage solves one n x n system
 (`plant_solve`). Per step: two rhs evaluations and one controller evaluation (which also
 gives the step's tau and ghat), against RK4's four rhs evaluations.
 
-Backends (`run_vm`, `run_compiled`) evaluate the same interval Function (`interval_fn`: the
-steps of one output period, the record at its start, and tau's mean, min and max over the
-period's steps), by CasADi's VM or as generated C compiled by cffi.
-"""
+Also ETD2 (`etd2_step`, docs/exponential-layer.md), exponential in the same block (phi_1,
+phi_2 of h L from rmfc_codegen.exponential), with substeps where a step crosses the layer;
+its compiled loop evaluates each stage split as the RK4 driver does (`rmfc_codegen.driver`,
+`build.ClosedLoop.rhs_sums`: the rule sums and theta_dot in C), so it agrees with the VM to
+rounding (1e-12 relative on a step), not bit for bit.
+Backends (`run_vm`, `run_compiled`) evaluate the same interval Function (`interval_fn`), by
+CasADi's VM or as generated C compiled by cffi."""
 
 from __future__ import annotations
 
@@ -51,8 +54,9 @@ from rmfc_codegen.c_source import (
     work_sizes,
 )
 from rmfc_codegen.compile import CompiledModel, load, simulation_flags
-from rmfc_codegen.driver import TEMPLATES, complement
-from rmfc_codegen.generate import box_function, layout_of, renamed
+from rmfc_codegen.driver import stiff_driver_source
+from rmfc_codegen.exponential import etd2_combine, etd_factors, plant_solve
+from rmfc_codegen.generate import box_function, layout_of, renamed, rule_blocks
 from rmfc_codegen.run_plan import Plan, TauAccumulator, TauRun
 
 # ROS2's gamma (Verwer et al. 1999): 1 + 1/sqrt(2) makes the method L-stable.
@@ -61,6 +65,16 @@ GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 COMPILED_CHUNK_STEPS = 4000
 # Prefix of the generated C of the ROS2 integrator (its own translation unit).
 STIFF_PREFIX = "rmfc_ros2"
+# The same for the exponential integrator ETD2 (method "etd2", `etd2_step`).
+ETD_PREFIX = "rmfc_etd2"
+# ETD2's crossing substeps: a step whose tanh(s_i phi_i / eps) at the stage point moves by
+# more than CROSSING_JUMP (of its range 2) in any joint is redone as CROSSING_SUBSTEPS ETD2
+# steps of h / CROSSING_SUBSTEPS (without it, a step that starts saturated crosses the layer
+# explicitly and tau overshoots by up to 100 N m: docs/exponential-layer.md).
+CROSSING_JUMP = 0.5
+CROSSING_SUBSTEPS = 8
+# The methods of this module: name -> (prefix of its C, loop template).
+METHODS = {"ros2": (STIFF_PREFIX, "ros2_driver.c.j2"), "etd2": (ETD_PREFIX, "etd2_driver.c.j2")}
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,22 +87,29 @@ class StiffLoop:
     terms: ca.Function
     rhs: ca.Function
     codegen: bool
+    # terms with the rule sums as a fifth input (`stiff_terms(sums=True)`), for ETD2's split
+    # stage evaluation; None without the closed loop's split (`build.ClosedLoop.rhs_sums`)
+    terms_sums: ca.Function | None = None
 
 
-def stiff_terms(cl: ClosedLoop, plant: object, *, fused: bool = False) -> ca.Function:
-    """(x, t, noise, p) -> (a, d, B, tau, ghat): J's plant block through eq. 15's robust term
-    (module docstring), tau and ghat of eq. 15 at x. `plant` as in `build.as_plant` (the
-    closed loop's own plant: B = d qdd / d tau of the real arm)."""
+def stiff_terms(cl: ClosedLoop, plant: object, *, fused: bool = False,
+                sums: bool = False) -> ca.Function:
+    """(x, t, noise, p) -> (a, d, B, tau, ghat, varphi): J's plant block through eq. 15's
+    robust term (module docstring), tau, ghat and varphi = tanh(s phi / eps) of eq. 15 at x.
+    `plant` as in `build.as_plant` (the closed loop's own plant: B = d qdd / d tau).
+    `sums`: a fifth input, the rule sums (`build.ClosedLoop.rhs_sums`' layout), given
+    instead of formed (the split stage evaluation of the generated loops)."""
     ctl, config = cl.controller, cl.config
     n = config.n
     x = ca.MX.sym("x", cl.n_x)
     t = ca.MX.sym("t")
     noise = ca.MX.sym("noise", 2 * n)
     p = ca.MX.sym("p", cl.n_p)
+    given = ca.MX.sym("sums", 3 * n) if sums else None
     q, qd = x[cl.q], x[cl.qd]
     terms = controller_terms(
         ca.vertcat(q, qd) + noise, x[cl.qM], x[cl.qdM], x[cl.theta], x[cl.vartheta], t,
-        config, ctl.rule_base, ctl.P, fused_sums=fused,
+        config, ctl.rule_base, ctl.P, fused_sums=fused, sums=given,
     )
     eps = config.adaptation.eps
     dtau_ds = -x[cl.vartheta] * terms.phi**2 * (1 - terms.varphi**2) / (eps * terms.ghat)
@@ -100,48 +121,27 @@ def stiff_terms(cl: ClosedLoop, plant: object, *, fused: bool = False) -> ca.Fun
     a = ca.DM(ctl.P[:, 1, 0]) * dtau_ds
     d = ca.DM(ctl.P[:, 1, 1]) * dtau_ds
     return ca.Function(
-        "stiff_terms", [x, t, noise, p], [a, d, b, terms.tau, terms.ghat],
-        ["x", "t", "noise", "p"], ["a", "d", "B", "tau", "ghat"],
+        "stiff_terms", [x, t, noise, p] + ([given] if sums else []),
+        [a, d, b, terms.tau, terms.ghat, terms.varphi],
+        ["x", "t", "noise", "p"] + (["sums"] if sums else []),
+        ["a", "d", "B", "tau", "ghat", "varphi"],
     )
 
 
-def stiff_loop(cl: ClosedLoop, plant: object, *, codegen: bool = False) -> StiffLoop:
+def stiff_loop(cl: ClosedLoop, plant: object, *, codegen: bool = False,
+               split: bool = False) -> StiffLoop:
     """The closed loop with its stiff terms; `codegen`: the Functions formulated for
-    generated C (fused rule sums, `build.ClosedLoop.rhs_codegen`; the same bits)."""
+    generated C (fused rule sums, `build.ClosedLoop.rhs_codegen`; the same bits); `split`:
+    also the stiff terms from given rule sums (`terms_sums`, for `build.ClosedLoop.rhs_sums`)."""
     rhs = cl.rhs_codegen if codegen and cl.rhs_codegen is not None else cl.rhs
-    return StiffLoop(cl, stiff_terms(cl, plant, fused=codegen), rhs, codegen)
+    return StiffLoop(cl, stiff_terms(cl, plant, fused=codegen), rhs, codegen,
+                     stiff_terms(cl, plant, sums=True) if split else None)
 
 
-def solve_small(m: ca.MX, b: ca.MX) -> ca.MX:
-    """m^-1 b for a small dense n x n m by Gaussian elimination without pivoting, unrolled
-    (n is the number of joints). Safe for ROS2's plant matrix: it is similar by a positive
-    diagonal to I + c D^1/2 H^-1 D^1/2 (symmetric positive definite), so every leading
-    principal minor is positive (`plant_solve`)."""
-    n = m.shape[0]
-    rows = [[m[i, j] for j in range(n)] for i in range(n)]
-    rhs = [b[i] for i in range(n)]
-    for k in range(n):
-        for i in range(k + 1, n):
-            f = rows[i][k] / rows[k][k]
-            rows[i] = [rows[i][j] - f * rows[k][j] for j in range(n)]
-            rhs[i] = rhs[i] - f * rhs[k]
-    out = [None] * n
-    for i in reversed(range(n)):
-        acc = rhs[i]
-        for j in range(i + 1, n):
-            acc = acc - rows[i][j] * out[j]
-        out[i] = acc / rows[i][i]
-    return ca.vertcat(*out)
-
-
-def plant_solve(r1: ca.MX, r2: ca.MX, a: ca.MX, d: ca.MX, b: ca.MX, c: float) -> tuple:
-    """(u, v) solving W [u; v] = [r1; r2] on the plant block, W = [[I, -c I], [-c B diag(a),
-    I - c B diag(d)]] (c = gamma h): v = (I - c B diag(d + c a))^-1 (r2 + c B (a * r1)),
-    u = r1 + c v."""
-    n = r1.shape[0]
-    m = ca.DM.eye(n) - c * b * ca.repmat((d + c * a).T, n, 1)
-    v = solve_small(m, r2 + c * ca.mtimes(b, a * r1))
-    return r1 + c * v, v
+def _check_plant_first(cl: ClosedLoop) -> None:  # the plant block is x[:2n]
+    plant = slice(cl.q.start, cl.qd.stop)
+    if plant != slice(0, 2 * cl.config.n):
+        raise ValueError(f"the stiff integrators need [q; qd] first in x, has {plant}")
 
 
 def ros2_step(sl: StiffLoop, step: float) -> ca.Function:
@@ -154,10 +154,8 @@ def ros2_step(sl: StiffLoop, step: float) -> ca.Function:
     nz = ca.MX.sym("noise", 2 * n)
     p = ca.MX.sym("p", cl.n_p)
     h, c = step, GAMMA * step
-    a, d, b, tau, ghat = sl.terms(x, t, nz, p)
-    plant = slice(cl.q.start, cl.qd.stop)
-    if plant != slice(0, 2 * n):
-        raise ValueError(f"ROS2 needs [q; qd] first in x, has {plant}")
+    a, d, b, tau, ghat = sl.terms(x, t, nz, p)[:5]
+    _check_plant_first(cl)
 
     # W is the identity outside the plant block: there the step is Heun's rule,
     # x + h/2 (f0 + f1), formed without the plant's k's (fewer passes over x).
@@ -176,16 +174,63 @@ def ros2_step(sl: StiffLoop, step: float) -> ca.Function:
     )
 
 
-def interval_fn(sl: StiffLoop, step: float, every: int) -> ca.Function:
-    """One output interval of `every` ROS2 steps: (x, box_max, t_row (1 x every), noise_cols
-    (2n x every), p) -> (x_end, box_max_end, record, taus).
+def _etd2_single(sl: StiffLoop, step: float) -> ca.Function:
+    """One ETD2RK step (Cox and Matthews 2002) with the plant block's linear part L_n
+    (`exponential.plant_matrix`) frozen at the step's start (docs/exponential-layer.md), and
+    the stage point's varphi: (x, t, noise, p) -> (x_next, tau, ghat, varphi_0, varphi_1)."""
+    cl = sl.cl
+    n, h = cl.config.n, step
+    x, t = ca.MX.sym("x", cl.n_x), ca.MX.sym("t")
+    nz, p = ca.MX.sym("noise", 2 * n), ca.MX.sym("p", cl.n_p)
+    _check_plant_first(cl)
+    a, d, b, tau, ghat, varphi0 = sl.terms(x, t, nz, p)
+    p1, p2 = etd_factors(n, h)(a, d, b)
+    f0 = sl.rhs(x, t, nz, p)
+    k1 = ca.mtimes(p1, f0[: 2 * n])
+    xs = ca.vertcat(x[: 2 * n] + h * k1, x[2 * n :] + h * f0[2 * n :])
+    f1 = sl.rhs(xs, t + h, nz, p)
+    x_next = ca.vertcat(x[: 2 * n] + h * etd2_combine(k1, f1[: 2 * n] - f0[: 2 * n], p1, p2),
+                        x[2 * n :] + (0.5 * h) * (f0[2 * n :] + f1[2 * n :]))
+    varphi1 = sl.terms(xs, t + h, nz, p)[5]
+    return ca.Function("etd2_single", [x, t, nz, p], [x_next, tau, ghat, varphi0, varphi1])
+
+
+def etd2_step(sl: StiffLoop, step: float) -> ca.Function:
+    """ETD2 (`_etd2_single`: exponential on the plant block's linear part, Heun's rule
+    x + h/2 (f0 + f1) on the slow states), redone as CROSSING_SUBSTEPS steps of
+    h / CROSSING_SUBSTEPS where varphi at the stage point differs from varphi at x_n by
+    more than CROSSING_JUMP in any joint (a step that starts saturated has L_n ~ 0 and
+    crosses the layer explicitly; docs/exponential-layer.md). A conditional: only the taken
+    branch runs. (x, t, noise, p) -> (x_next, tau, ghat), tau and ghat at the step's start."""
+    cl, m = sl.cl, CROSSING_SUBSTEPS
+    full, sub = _etd2_single(sl, step), _etd2_single(sl, step / m)
+    args = x, t, nz, p = [ca.MX.sym("x", cl.n_x), ca.MX.sym("t"),
+                          ca.MX.sym("noise", 2 * cl.config.n), ca.MX.sym("p", cl.n_p)]
+    x_full, tau, ghat, v0, v1 = full(*args)
+    xs = x
+    for j in range(m):
+        xs = sub(xs, t + j * (step / m), nz, p)[0]
+    xf = ca.MX.sym("x_full", cl.n_x)
+    pick = ca.Function.conditional("pick", [ca.Function("keep", [*args, xf], [xf])],
+                                   ca.Function("substeps", [*args, xf], [xs]))
+    x_next = pick(ca.mmax(ca.fabs(v1 - v0)) > CROSSING_JUMP, *args, x_full)
+    return ca.Function("etd2_step", args, [x_next, tau, ghat], ["x", "t", "noise", "p"],
+                       ["x_next", "tau", "ghat"])
+
+
+STEPS = {"ros2": ros2_step, "etd2": etd2_step}
+
+
+def interval_fn(sl: StiffLoop, step: float, every: int, method: str = "ros2") -> ca.Function:
+    """One output interval of `every` steps of `method` (STEPS): (x, box_max, t_row
+    (1 x every), noise_cols (2n x every), p) -> (x_end, box_max_end, record, taus).
     record = [q; qd; qM; qdM; vartheta; tau; ghat] at the interval's start (the layout of
     `simulate`'s records); taus the tau of eq. 15 at the start of each step of the interval
     (n x every), reduced to tau's statistics by `run_plan.TauAccumulator`, as for every
     backend; box_max the running max of the box violation after every step."""
     cl = sl.cl
     n = cl.config.n
-    one = ros2_step(sl, step)
+    one = STEPS[method](sl, step)
     x = ca.MX.sym("x", cl.n_x)
     bmax = ca.MX.sym("box_max")
     t = ca.MX.sym("t")
@@ -250,89 +295,129 @@ def _run(call_chunk, call_one, cl: ClosedLoop, plan: Plan, per_chunk: int,
 _VM_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _vm_functions(cl: ClosedLoop, plant: object, step: float, every: int, per_chunk: int):
+def _vm_functions(cl: ClosedLoop, plant: object, step: float, every: int, per_chunk: int,
+                  method: str):
     per_loop = _VM_CACHE.setdefault(cl, {})
-    key = (step, every, per_chunk)
+    key = (step, every, per_chunk, method)
     if key not in per_loop:
-        one = interval_fn(stiff_loop(cl, plant), step, every)
+        one = interval_fn(stiff_loop(cl, plant), step, every, method)
         per_loop[key] = (chunk_fn(one, per_chunk), one)
     return per_loop[key]
 
 
 def run_vm(cl: ClosedLoop, plant: object, plan: Plan, every_step: bool = False,
-           per_chunk: int = 10) -> TauRun:
-    """ROS2 in CasADi's VM."""
-    chunk, one = _vm_functions(cl, plant, plan.step, plan.output_every, per_chunk)
+           per_chunk: int = 10, method: str = "ros2") -> TauRun:
+    """`method` (STEPS: "ros2" or "etd2") in CasADi's VM."""
+    chunk, one = _vm_functions(cl, plant, plan.step, plan.output_every, per_chunk, method)
     return _run(chunk, one, cl, plan, per_chunk, every_step)
 
 
 _COMPILED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def stage_functions(sl: StiffLoop, step: float, prefix: str) -> dict[str, ca.Function]:
-    """The pieces of one ROS2 step for the compiled loop (templates/ros2_driver.c.j2), each
-    (x, t, noise, p) unless stated: `k1` -> (f0, k1 (plant block), tau, ghat, a, d, B), the
-    rhs and the stiff terms at the step's start with their controller terms shared (CSE);
-    `k1_still`, the same with rhs_still's part of f0 (every gate 0); `rhs`, `rhs_still`,
-    `gates` (build.ClosedLoop); `solve(r, a, d, B) -> k`, the plant block's W^-1 r
-    (`plant_solve`); `box(x)`."""
+def _gated_pieces(sl: StiffLoop, prefix: str) -> dict[str, ca.Function]:
+    """`rhs`, `rhs_still`, `gates` (build.ClosedLoop) in the loop's prefix, `box(x)`."""
+    cl = sl.cl
+    return {"rhs": renamed(sl.rhs, f"{prefix}_rhs"),
+            "rhs_still": renamed(cl.rhs_still, f"{prefix}_rhs_still"),
+            "gates": renamed(cl.gates, f"{prefix}_gates"),
+            "box": box_function(cl, cl.config.n, f"{prefix}_box")}
+
+
+def _split_pieces(sl: StiffLoop, prefix: str) -> dict[str, ca.Function]:
+    """ETD2's stage functions of the split evaluation (`stage_functions`): the stiff terms
+    and `rhs_sums` from the same given sums, their controller terms shared (CSE)."""
+    cl = sl.cl
+    x, t = ca.MX.sym("x", cl.n_x), ca.MX.sym("t")
+    nz, p = ca.MX.sym("noise", 2 * cl.config.n), ca.MX.sym("p", cl.n_p)
+    sums = ca.MX.sym("sums", cl.rhs_sums.nnz_in(4))
+    args, names = [x, t, nz, p, sums], ["x", "t", "noise", "p", "sums"]
+    a, d, b, tau, ghat, varphi = sl.terms_sums.call(args, True, False)
+    rest = cl.rhs_sums.call(args, True, False)[0]
+    return {"rule_memberships": renamed(cl.rule_memberships, f"{prefix}_rule_memberships"),
+            "k1_sums": ca.Function(f"{prefix}_k1_sums", args, [rest, tau, ghat, a, d, b, varphi],
+                                   names, ["rest", "tau", "ghat", "a", "d", "B", "varphi"],
+                                   {"cse": True}),
+            "rhs2_sums": ca.Function(f"{prefix}_rhs2_sums", args, [rest, varphi], names,
+                                     ["rest", "varphi"], {"cse": True})}
+
+
+def stage_functions(sl: StiffLoop, step: float, prefix: str, method: str = "ros2",
+                    split: bool = False) -> dict[str, ca.Function]:
+    """The pieces of one step of `method` for its compiled loop, each (x, t, noise, p) unless
+    stated. ROS2 (templates/ros2_driver.c.j2): `k1` -> (f0, k1 (plant block), tau, ghat, a,
+    d, B), the rhs and the stiff terms at the step's start with their controller terms
+    shared (CSE); `k1_still`, the same with rhs_still's part of f0 (every gate 0); `rhs`,
+    `rhs_still`; `solve(r, a, d, B) -> k`, the plant block's W^-1 r (`plant_solve`). ETD2
+    (etd2_driver.c.j2): `k1` / `k1_still` -> (f0, tau, ghat, a, d, B, varphi); `factors`
+    / `factors_sub` -> (phi1, phi2) of h L and h L / CROSSING_SUBSTEPS; `rhs2` / `rhs2_still`
+    -> (f, varphi) at the stage point; `combine(k1, r2, phi1, phi2) -> k2`. Both: `gates`
+    (build.ClosedLoop), `box(x)`. ETD2 with `split` (the closed loop's split, as the RK4
+    driver's: `rmfc_codegen.driver`) instead of k1*, rhs2*, gates: `rule_memberships`,
+    `k1_sums` (x, t, noise, p, sums) -> (rest, tau, ghat, a, d, B, varphi), `rhs2_sums`
+    -> (rest, varphi), rest = `build.ClosedLoop.rhs_sums`' output (the rest of xdot, the
+    adaptation's gains, the gates)."""
     cl, c = sl.cl, GAMMA * step
     n = cl.config.n
     x, t = ca.MX.sym("x", cl.n_x), ca.MX.sym("t")
     nz, p = ca.MX.sym("noise", 2 * n), ca.MX.sym("p", cl.n_p)
-    args = [x, t, nz, p]
-    a, d, b, tau, ghat = sl.terms.call(args, True, False)
-    outs = {}
-    for key, rhs in (("k1", sl.rhs), ("k1_still", cl.rhs_still)):
+    args, names = [x, t, nz, p], ["x", "t", "noise", "p"]
+    a, d, b, tau, ghat, varphi = sl.terms.call(args, True, False)
+    pieces = _gated_pieces(sl, prefix)
+    outs = {} if not split else _split_pieces(sl, prefix)
+    for key, rhs in () if split else (("", sl.rhs), ("_still", cl.rhs_still)):
         f0 = rhs.call(args, True, False)[0]
+        if method == "etd2":
+            outs["k1" + key] = ca.Function(
+                f"{prefix}_k1{key}", args, [f0, tau, ghat, a, d, b, varphi], names,
+                ["f0", "tau", "ghat", "a", "d", "B", "varphi"], {"cse": True})
+            outs["rhs2" + key] = ca.Function(f"{prefix}_rhs2{key}", args, [f0, varphi], names,
+                                             ["f", "varphi"], {"cse": True})
+            continue
         k1 = ca.vertcat(*plant_solve(f0[:n], f0[n : 2 * n], a, d, b, c))
-        outs[key] = ca.Function(f"{prefix}_{key}", args, [f0, k1, tau, ghat, a, d, b],
-                                ["x", "t", "noise", "p"],
-                                ["f0", "k1", "tau", "ghat", "a", "d", "B"], {"cse": True})
-    r, av, dv, bm = (ca.MX.sym(k, m, w) for k, m, w in
+        outs["k1" + key] = ca.Function(f"{prefix}_k1{key}", args, [f0, k1, tau, ghat, a, d, b],
+                                       names, ["f0", "k1", "tau", "ghat", "a", "d", "B"],
+                                       {"cse": True})
+    if method == "etd2":
+        k1s, r2s, p1s, p2s = (ca.MX.sym(k, 2 * n, w) for k, w in
+                              (("k1", 1), ("r2", 1), ("phi1", 2 * n), ("phi2", 2 * n)))
+        outs["combine"] = ca.Function(f"{prefix}_combine", [k1s, r2s, p1s, p2s],
+                                      [etd2_combine(k1s, r2s, p1s, p2s)],
+                                      ["k1", "r2", "phi1", "phi2"], ["k2"])
+        outs["factors"] = etd_factors(n, step, f"{prefix}_factors")
+        outs["factors_sub"] = etd_factors(n, step / CROSSING_SUBSTEPS, f"{prefix}_factors_sub")
+        return {**outs, **({} if split else {"gates": pieces["gates"]}), "box": pieces["box"]}
+    r, av, dv, bm = (ca.MX.sym(k, mm, w) for k, mm, w in
                      (("r", 2 * n, 1), ("a", n, 1), ("d", n, 1), ("B", n, n)))
-    solve = ca.Function(f"{prefix}_solve", [r, av, dv, bm],
-                        [ca.vertcat(*plant_solve(r[:n], r[n:], av, dv, bm, c))],
-                        ["r", "a", "d", "B"], ["k"])
-    return {**outs, "rhs": renamed(sl.rhs, f"{prefix}_rhs"),
-            "rhs_still": renamed(cl.rhs_still, f"{prefix}_rhs_still"),
-            "gates": renamed(cl.gates, f"{prefix}_gates"), "solve": solve,
-            "box": box_function(cl, n, f"{prefix}_box")}
+    outs["solve"] = ca.Function(f"{prefix}_solve", [r, av, dv, bm],
+                                [ca.vertcat(*plant_solve(r[:n], r[n:], av, dv, bm, c))],
+                                ["r", "a", "d", "B"], ["k"])
+    return {**outs, **pieces}
 
 
-def generate_ros2(cl: ClosedLoop, plant: object, step: float) -> GeneratedModel:
-    """C of the stage functions (`stage_functions`, formulated for generated C) and the loop
-    `<STIFF_PREFIX>_drive` (templates/ros2_driver.c.j2) as one translation unit. Needs the
-    closed loop's dead-zone gates (`build.ClosedLoop.gates`, `rhs_still`)."""
-    p = STIFF_PREFIX
+def generate_compiled(cl: ClosedLoop, plant: object, step: float,
+                      method: str = "ros2") -> GeneratedModel:
+    """C of the stage functions of `method` (`stage_functions`, formulated for generated C)
+    and its loop `<prefix>_drive` (METHODS: templates/ros2_driver.c.j2 or etd2_driver.c.j2)
+    as one translation unit. Needs the closed loop's dead-zone gates
+    (`build.ClosedLoop.gates`, `rhs_still`); ETD2 evaluates its stages split where the
+    closed loop offers it (`generate.rule_blocks`; else by the full rhs, as before)."""
+    p, template = METHODS[method]
     lay = layout_of(cl)
     if not lay.gated:
-        raise ValueError("the compiled ROS2 loop needs the closed loop's dead-zone gates")
-    funcs = stage_functions(stiff_loop(cl, plant, codegen=True), step, p)
+        raise ValueError(f"the compiled {method} loop needs the closed loop's dead-zone gates")
+    # ETD2 evaluates its stages split as the RK4 driver does, where the closed loop has it
+    blocks = rule_blocks(cl, lay) if method == "etd2" else ()
+    sl = stiff_loop(cl, plant, codegen=True, split=bool(blocks))
+    funcs = stage_functions(sl, step, p, method, bool(blocks))
     options = GenerateOptions(prefix=p)
     body = casadi_source(funcs, options)
     sizes = work_sizes(body)
     specs = {k: with_c_work(function_spec(f), sizes) for k, f in funcs.items()}
-    n, nx, ci = lay.n, lay.n_x, options.casadi_int
-    spans = lay.gated
-    rest = complement(spans, nx)
-    n_rest = nx - sum(b - a for a, b in spans)
-    still_copies, pos = [], 0  # rhs_still's output is the rest of xdot in order
-    for lo_, hi_ in rest:
-        still_copies.append((lo_, hi_, pos - lo_))
-        pos += hi_ - lo_
-    lo, hi = dependency_span(funcs["box"], nx)
-    w_off = 3 * nx + n_rest + 12 * n + n * n + 2 * len(spans)  # the template's work layout
-    drive = TEMPLATES.get_template("ros2_driver.c.j2").render(
-        P=p, n=n, nx=nx, n_nz=2 * n, n_p=lay.n_p, vt=lay.vartheta[0], n_rest=n_rest,
-        n_g=len(spans), n_work=w_off + max(f.sz_w for f in specs.values()),
-        sz_arg=max(f.sz_arg for f in specs.values()),
-        sz_res=max(f.sz_res for f in specs.values()),
-        sz_iw=max([f.sz_iw for f in specs.values()] + [1]),
-        spans=[(j, a, b) for j, (a, b) in enumerate(spans)], still_copies=still_copies,
-        rest_np=[(max(a, 2 * n), b) for a, b in rest if b > 2 * n], lo=lo, hi=hi,
-        box_rest=[(max(a, lo), min(b, hi)) for a, b in rest if max(a, lo) < min(b, hi)],
-    )
+    ci = options.casadi_int
+    drive = stiff_driver_source(template, p, specs, lay, dependency_span(funcs["box"], lay.n_x),
+                                blocks, etd2=method == "etd2", m=CROSSING_SUBSTEPS,
+                                jump=repr(CROSSING_JUMP))
     cdef = "".join(
         f"int {p}_{k}(const double** arg, double** res, {ci}* iw, double* w, int mem);\n"
         for k in funcs
@@ -347,24 +432,26 @@ def generate_ros2(cl: ClosedLoop, plant: object, step: float) -> GeneratedModel:
                           functions=tuple(specs.values()), layout=lay, casadi_int=ci)
 
 
-def compiled_ros2(cl: ClosedLoop, plant: object, step: float) -> CompiledModel:
-    """`generate_ros2` compiled (simulation flags), once per closed loop and step in a
-    process; the disk cache of `rmfc_codegen.compile` makes it once per machine."""
+def compiled_stiff(cl: ClosedLoop, plant: object, step: float,
+                   method: str = "ros2") -> CompiledModel:
+    """`generate_compiled` compiled (simulation flags), once per closed loop, step and
+    method in a process; the disk cache of `rmfc_codegen.compile` makes it once per
+    machine."""
     per_loop = _COMPILED.setdefault(cl, {})
-    key = (step, simulation_flags())
+    key = (step, simulation_flags(), method)
     if key not in per_loop:
-        per_loop[key] = load(generate_ros2(cl, plant, step), simulation_flags())
+        per_loop[key] = load(generate_compiled(cl, plant, step, method), simulation_flags())
     return per_loop[key]
 
 
 def run_compiled(cl: ClosedLoop, plant: object, plan: Plan, every_step: bool = False,
-                 chunk_steps: int = COMPILED_CHUNK_STEPS) -> TauRun:
-    """ROS2 as generated C (`<STIFF_PREFIX>_drive`), one cffi call per chunk of output
+                 chunk_steps: int = COMPILED_CHUNK_STEPS, method: str = "ros2") -> TauRun:
+    """`method` as generated C (`<prefix>_drive`), one cffi call per chunk of output
     periods (about `chunk_steps` steps); tau's statistics from each chunk's every-step tau
     (`run_plan.TauAccumulator`; the driver's own per-period mean, min and max are its
     check, tests/test_stiff.py)."""
-    cm = compiled_ros2(cl, plant, plan.step)
-    lib, p, n = cm.lib, STIFF_PREFIX, cl.config.n
+    cm = compiled_stiff(cl, plant, plan.step, method)
+    lib, p, n = cm.lib, METHODS[method][0], cl.config.n
     every = plan.output_every
     periods = plan.steps // every
     x = np.array(plan.x0, dtype=float)

@@ -240,3 +240,24 @@ def test_simulate_command_reports_bad_reference(capsys: pytest.CaptureFixture, t
     assert main(["simulate", "planar_3link", "--reference", str(ref), "--out",
                  str(tmp_path / "x")]) == 2
     assert 'field "l1"[0] = 1.0 must be < 0' in capsys.readouterr().err
+
+
+def test_reference_path_is_the_closed_form_of_eq_3() -> None:
+    """qM of the linear reference model (eq. 3) from q0, qd0 under v = V sin(w t + phase):
+    the particular solution Im(V e^{i(w t + phase)} / (l1 + i w l2 + w^2) * -1) plus the
+    homogeneous one by the eigenvalues of [[0, 1], [l1, l2]] (distinct here), against
+    `reference_path`'s RK4 at 1 ms substeps (its documented accuracy, ~1e-10)."""
+    ref = design.default_reference(((-2.0, 2.0), (-1.0, 3.0)), ("revolute", "revolute"))
+    ref = replace(ref, q0=(0.3, -0.2), qd0=(0.1, 0.4))
+    path = design.reference_path(ref, horizon=5.0)
+    for i in range(2):
+        l1, l2, amp = ref.l1[i], ref.l2[i], ref.amplitude[i]
+        w, ph = ref.frequency[i], ref.phase[i]
+        c = amp / (-(w**2) - l1 - 1j * w * l2)  # q_p = Im(c e^{i(w t + ph)})
+        qp0, qdp0 = (c * np.exp(1j * ph)).imag, (1j * w * c * np.exp(1j * ph)).imag
+        lam = np.roots([1.0, -l2, -l1])  # s^2 - l2 s - l1 = 0
+        coef = np.linalg.solve(np.array([[1, 1], lam]), [ref.q0[i] - qp0, ref.qd0[i] - qdp0])
+        t = path.t
+        exact = ((coef[None, :] * np.exp(np.outer(t, lam))).sum(axis=1)
+                 + (c * np.exp(1j * (w * t + ph))).imag).real
+        np.testing.assert_allclose(path.qM[:, i], exact, atol=1e-9)

@@ -185,16 +185,20 @@ def header_number(files, prefix, macro):
 
 def test_coupling_constants_in_header_and_hash():
     """NAME_COUPLING = the arm's own design coupling (closed form of two joints along qM)
-    x lag_factor(delay, T_f / Ts); the hash changes with every constant of the step."""
+    x lag_factor (m + 2 delay + T_f / Ts, m = max(1, sliding time / Ts)); the hash changes
+    with every constant of the step."""
     dyn = derive.derive_dynamics(ARM)
     c = controller()
     from_rk4 = discrete.design_coupling(c, dyn.H)
     plain = package("imp_c")
-    assert header_number(plain, "imp_c", "COUPLING") == from_rk4
+    assert header_number(plain, "imp_c", "COUPLING") == from_rk4  # deadbeat: m = 1
     assert header_number(plain, "imp_c", "DISTURBANCE_GAIN") == discrete.DISTURBANCE_GAIN
     lagged = package("imp_c", delay=1, velocity_filter=0.002)
     want = from_rk4 * (1 + 2 * 1 + 0.002 / TS)
     assert header_number(lagged, "imp_c", "COUPLING") == pytest.approx(want, rel=1e-15)
+    noisy = package("imp_c", sliding_time=0.005)  # m = 0.005 / Ts samples
+    assert header_number(noisy, "imp_c", "COUPLING") == pytest.approx(
+        from_rk4 * 0.005 / TS, rel=1e-15)
     digests = {re.search(r'_CONFIG_SHA256 "(\w+)"', files["imp_c.h"]).group(1)
                for files in (plain, lagged, package("imp_c", effort=EFFORT),
                              package("imp_c", discretisation="explicit"))}

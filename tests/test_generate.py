@@ -61,6 +61,24 @@ def assert_close(a, b, tol=1e-12):
     assert np.max(np.abs(a - b)) <= tol * scale, np.max(np.abs(a - b))
 
 
+def ulp_start(x0):
+    """x0 with q_1(0) one ulp up: the loop's own sensitivity to rounding."""
+    x1 = np.array(x0, dtype=float)
+    x1[0] = np.nextafter(x1[0], np.inf)
+    return x1
+
+
+def assert_within_rounding(tr, ref, nudged, fields, factor=10.0):
+    """Each field of trajectory tr within `factor` times the spread that one ulp in q_1(0)
+    causes (nudged: the same run from `ulp_start`), plus 1e-12 of its scale: the split
+    driver sums the rules in another order, and the closed loop amplifies rounding alike."""
+    for field in fields:
+        a, b = np.asarray(getattr(tr, field)), np.asarray(getattr(ref, field))
+        spread = float(np.max(np.abs(np.asarray(getattr(nudged, field)) - a)))
+        scale = max(1.0, float(np.max(np.abs(b))))
+        assert np.max(np.abs(a - b)) <= factor * spread + 1e-12 * scale, field
+
+
 # --- the C text --------------------------------------------------------------------------------
 
 
@@ -200,22 +218,35 @@ def test_compiled_backends_equal_vm(paper_dynamics, rule_base, monkeypatch):
     )
     x0 = initial_state(cl, theta0)
     noise = rng.uniform(-0.05, 0.05, (40, 4))  # noise held per 1 ms period, 4 steps each
-    runs = {
-        b: simulate(cl, x0, 0.04, 2.5e-4, noise_samples=noise, output_every=2, backend=b,
-                    progress=False)
-        for b in ("vm", "integrator", "driver")
-    }
+    def run(loop, backend, start=x0):
+        return simulate(loop, start, 0.04, 2.5e-4, noise_samples=noise, output_every=2,
+                        backend=backend, progress=False)
+
+    # the driver as generated (rule sums in lanes, `driver.SUM_LANES`) and without the split
+    # (rhs / rhs_still, the VM's order of every operation)
+    unsplit = replace(cl, rule_blocks=())
+    runs = {"vm": run(cl, "vm"), "integrator": run(cl, "integrator"),
+            "driver": run(cl, "driver"), "driver-unsplit": run(unsplit, "driver"),
+            "driver-nudged": run(cl, "driver", ulp_start(x0))}
     # chunks of 6 steps: a chunk boundary inside an output interval and a noise period
     monkeypatch.setattr(backends, "DRIVER_CHUNK_STEPS", 6)
-    runs["driver-chunked"] = simulate(cl, x0, 0.04, 2.5e-4, noise_samples=noise,
-                                      output_every=2, backend="driver", progress=False)
+    runs["driver-chunked"] = run(cl, "driver")
     ref = runs["vm"]
-    for b in ("integrator", "driver", "driver-chunked"):
+    fields = ("t", "q", "qd", "qM", "qdM", "tau", "ghat", "vartheta", "x_final")
+    for b in ("integrator", "driver-unsplit", "driver", "driver-chunked"):
         tr = runs[b]
-        for field in ("t", "q", "qd", "qM", "qdM", "tau", "ghat", "vartheta", "x_final"):
+        for field in fields:
             assert getattr(tr, field).shape == getattr(ref, field).shape, field
-            assert_close(getattr(tr, field), getattr(ref, field), 1e-12)
-        assert tr.box_violation_max == pytest.approx(ref.box_violation_max, abs=1e-12)
+            if b != "driver-chunked":
+                continue
+            # chunks change nothing: the same bits as one call
+            assert np.array_equal(getattr(tr, field), getattr(runs["driver"], field)), field
+        if b in ("integrator", "driver-unsplit"):
+            for field in fields:
+                assert_close(getattr(tr, field), getattr(ref, field), 1e-12)
+        else:
+            assert_within_rounding(tr, ref, runs["driver-nudged"], fields)
+        assert tr.box_violation_max == pytest.approx(ref.box_violation_max, abs=1e-9)
 
 
 def test_driver_survives_functions_that_use_argument_scratch(paper_dynamics):
@@ -268,8 +299,10 @@ def _gate_patterns(cl, tr, x0, noise, theta0, steps_per_noise):
 @pytest.mark.parametrize("offset", [(0.6, -0.5), (0.3, -0.8)])
 def test_gated_driver_equals_vm_as_the_dead_zone_switches(paper_dynamics, offset):
     """Started off the reference, each joint's dead zone switches on and off, one joint at a
-    time too: the driver (full rhs, rhs_still, skipped spans, lazily kept xs) must give the
-    VM's values exactly, and those states must really occur."""
+    time too: the unsplit driver (full rhs, rhs_still, skipped spans, lazily kept xs) must
+    give the VM's values exactly, the split one (rule sums in lanes, the adaptation in C, the
+    same skipping) the VM's to the loop's own rounding sensitivity, and those states must
+    really occur."""
     cl = build_closed_loop(paper_config(), paper_dynamics)
     rng = np.random.default_rng(3)
     theta0 = np.concatenate([np.concatenate([rng.uniform(-10, 10, cl.controller.rules),
@@ -278,13 +311,22 @@ def test_gated_driver_equals_vm_as_the_dead_zone_switches(paper_dynamics, offset
     x0 = initial_state(cl, theta0, q0=np.asarray(cl.config.reference.q0) + np.array(offset))
     h, horizon = 6.25e-5, 0.2
     noise = rng.uniform(-0.02, 0.02, (int(round(horizon / 1e-3)), 4))
-    runs = {b: simulate(cl, x0, horizon, h, noise_samples=noise, output_every=1, backend=b,
-                        progress=False) for b in ("vm", "driver")}
+    def run(loop, backend, start=x0):
+        return simulate(loop, start, horizon, h, noise_samples=noise, output_every=1,
+                        backend=backend, progress=False)
+
+    runs = {"vm": run(cl, "vm"), "unsplit": run(replace(cl, rule_blocks=()), "driver"),
+            "driver": run(cl, "driver"), "nudged": run(cl, "driver", ulp_start(x0))}
     patterns = _gate_patterns(cl, runs["vm"], x0, noise, theta0, 16)
     assert (0, 0) in patterns and (1, 1) in patterns and {(0, 1), (1, 0)} & patterns
-    for field in ("q", "qd", "tau", "ghat", "vartheta", "x_final"):
-        np.testing.assert_array_equal(getattr(runs["driver"], field), getattr(runs["vm"], field))
-    assert runs["driver"].box_violation_max == runs["vm"].box_violation_max
+    fields = ("q", "qd", "tau", "ghat", "vartheta", "x_final")
+    for field in fields:
+        np.testing.assert_array_equal(getattr(runs["unsplit"], field), getattr(runs["vm"], field))
+    assert runs["unsplit"].box_violation_max == runs["vm"].box_violation_max
+    assert _gate_patterns(cl, runs["driver"], x0, noise, theta0, 16) == patterns
+    assert_within_rounding(runs["driver"], runs["vm"], runs["nudged"], fields)
+    assert runs["driver"].box_violation_max == pytest.approx(runs["vm"].box_violation_max,
+                                                             rel=1e-9, abs=1e-12)
 
 
 def test_driver_without_gates_runs_the_plain_loop(paper_dynamics):

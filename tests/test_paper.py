@@ -131,10 +131,10 @@ def test_rk4_fast_step_keeps_rk4_from_amplifying_rounding():
     """At RK4's fast step (presets.RK4_FAST_STEP, the campaigns'), one ulp in q1(0) stays at
     rounding level over 2 s of the benchmark's scenario; at twice the step RK4 leaves its
     stability region in the tanh layer (near t = 1.3 s) and the ulp grows by more than seven
-    orders of magnitude. (The paper's converged step is 4 times smaller.)"""
+    orders of magnitude. (RK4's converged step is 4 times smaller.)"""
     assert _one_ulp_growth(presets.RK4_FAST_STEP, 2.0) < 1e-12
     assert _one_ulp_growth(2 * presets.RK4_FAST_STEP, 2.0) > 1e-9
-    assert presets.CONVERGED_STEP < presets.RK4_FAST_STEP
+    assert presets.RK4_CONVERGED_STEP < presets.RK4_FAST_STEP
 
 
 def test_relative_change_on_known_numbers():
@@ -146,16 +146,16 @@ def test_relative_change_on_known_numbers():
 def test_halving_the_default_step_changes_no_figure_by_one_percent():
     """The converged default (presets.CONVERGED_METHOD at CONVERGED_STEP) over 0-0.5 s of
     random-clean: halving the step changes the RMS, max |tau| and tau's total variation,
-    both over every step, by < 1 % (docs/step-study.md: all four scenarios over 4 s, all
-    < 0.3 %). The old default, RK4 at 1/64 ms, fails it over 0-0.5 s of nominal-clean
-    (max |tau| of joint 2 changes 4.9 %, the variation 8 %)."""
+    both over every step, by < 1 % (docs/step-study.md: all four scenarios over 4 s). RK4 at
+    the same 1/64 ms fails it over 0-0.5 s of nominal-clean (max |tau| of joint 2 changes
+    4.9 %, the variation 8 %)."""
     runs = step_study.run_study(("random-clean",), horizon=0.5, halvings=1)
     assert [r.step for r in runs] == [presets.CONVERGED_STEP, presets.CONVERGED_STEP / 2]
     changes = step_study.change_rows(runs)
     assert {key for _, key, _, _ in changes} == {"rms 0-2", "max_tau", "tv_tau"}
     assert all(c < step_study.STUDY_TOLERANCE for *_, c in changes), changes
-    old = step_study.run_study(("nominal-clean",), step=presets.RK4_FAST_STEP, horizon=0.5,
-                               halvings=1)
+    old = step_study.run_study(("nominal-clean",), step=presets.RK4_FAST_STEP, method="rk4",
+                               horizon=0.5, halvings=1)
     worst = {key: c for _, key, _, c in step_study.change_rows(old)}
     assert worst["max_tau"] > 0.03 and worst["tv_tau"] > 0.05, worst
 

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 import derive
+from rmfc_codegen import discrete
 from rmfc_codegen.cli import main
 from rmfc_codegen.errors import ExperimentError
 from rmfc_codegen.experiments import metrics, presets, runner, sampled_loop, sensors
-from rmfc_codegen.experiments.experiment import check_experiment
+from rmfc_codegen.experiments.experiment import check_experiment, sliding_time_of
 from rmfc_codegen.experiments.perturb import (
     COULOMB_VELOCITY,
     JointTerms,
@@ -125,6 +126,8 @@ def test_payload_on_a_urdf_link_moves_mass_and_centre():
     (["--effort", "10"], "--effort"),
     (["--quantisation", "1"], "--quantisation"),
     (["--delay", "-1"], "--delay"),
+    (["--sliding-time", "-0.001"], "--sliding-time"),
+    (["--sliding-time", "2"], "--sliding-time"),
     (["--plant", "planar_3link"], "plant"),
 ])
 def test_bad_sampled_options_are_one_message(argv, words, capsys):
@@ -188,7 +191,33 @@ def test_lag_factor_slows_the_implicit_term_for_delay_and_filter():
     assert sampled_loop.lag_factor(1, 0.0) == 3.0  # a = 1/3 < 2 sin(pi / 6) = 1
     assert sampled_loop.lag_factor(0, 2.0) == 3.0  # T_f = 2 ms at 1 kHz
     for d in range(1, 6):  # the deadbeat fraction stays below the delay's stability bound
-        assert 1 / sampled_loop.lag_factor(d, 0.0) < 2 * np.sin(np.pi / (2 * (2 * d + 1)))
+        for m in (1.0, 3.0):
+            bound = 2 * np.sin(np.pi / (2 * (2 * d + 1)))
+            assert 1 / sampled_loop.lag_factor(d, 0.0, m) < bound
+
+
+def test_sliding_time_spreads_the_robust_term_with_noisy_sensors():
+    """m = sliding time / Ts samples (never below one); `rmfc sampled` takes
+    NOISY_SLIDING_TIME with measurement noise and deadbeat without, unless told."""
+    assert discrete.sliding_samples(3e-3, 1e-3) == pytest.approx(3.0)
+    assert discrete.sliding_samples(3e-3, 4e-3) == 1.0
+    assert discrete.sliding_samples(0.0, 1e-3) == 1.0
+    noisy = presets.sampled_experiment(NOMINAL, controller="casadi", noise=True)
+    clean = presets.sampled_experiment(NOMINAL, controller="casadi")
+    told = presets.sampled_experiment(NOMINAL, controller="casadi", sliding_time=0.01)
+    assert sliding_time_of(noisy.loop, noisy.config) == discrete.NOISY_SLIDING_TIME
+    assert sliding_time_of(clean.loop, clean.config) == 0.0
+    assert sliding_time_of(told.loop, told.config) == 0.01
+    assert presets.describe(noisy)["sliding_time"] == discrete.NOISY_SLIDING_TIME
+
+
+def test_noisy_sliding_time_lowers_the_noise_gain_into_tau():
+    """The same noisy 1 kHz run, deadbeat against 3 ms: the torque's total variation falls
+    by more than half (the noise's gain into tau is divided by m = 3 in the layer)."""
+    runs = [runner.run(presets.sampled_experiment(
+        NOMINAL, controller="casadi", theta0="nominal", noise=True, horizon=1.0,
+        sliding_time=st)).summary["tau_tv_per_s"] for st in (0.0, 3e-3)]
+    assert all(fast < 0.5 * dead for dead, fast in zip(*runs, strict=True))
 
 
 def test_limit_use_reports_the_clamped_effort():

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import derive
-from rmfc_codegen import build, initialise, simulate, stiff
+from rmfc_codegen import build, exponential, initialise, simulate, stiff
 from rmfc_codegen.config import paper_config
 from rmfc_codegen.experiments import presets
 from rmfc_codegen.run_plan import make_plan
@@ -81,7 +81,7 @@ def test_solve_small_matches_numpy():
         m = np.eye(n) + 0.7 * h_inv @ np.diag(dpos)
         rhs = rng.normal(size=n)
         ms, bs = ca.MX.sym("m", n, n), ca.MX.sym("b", n)
-        got = np.asarray(ca.Function("s", [ms, bs], [stiff.solve_small(ms, bs)])(m, rhs))
+        got = np.asarray(ca.Function("s", [ms, bs], [exponential.solve_small(ms, bs)])(m, rhs))
         np.testing.assert_allclose(got.ravel(), np.linalg.solve(m, rhs), rtol=1e-12)
 
 

@@ -90,8 +90,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--backend", choices=CONTINUOUS_BACKENDS, default=None,
                      help="vm, integrator, driver or numpy (default: the fastest available)")
     sim.add_argument("--method", choices=CONTINUOUS_METHODS, default="rk4",
-                     help="integrator: rk4 (default) or ros2 (linearly implicit in the tanh "
-                          "layer; backends driver and vm)")
+                     help="integrator: rk4 (default), ros2 (linearly implicit in the tanh "
+                          "layer) or etd2 (exponential in it); the last two on backends "
+                          "driver and vm")
     add_plant_arguments(sim)
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     add_force_argument(sim)
@@ -157,7 +158,8 @@ def simulate_command(args: argparse.Namespace) -> int:
     experiment = check_experiment(presets.arm_experiment(
         arm_setup, horizon=args.horizon, theta0=args.theta0, seed=args.seed,
         offset=args.offset, backend=args.backend, method=args.method, plant=plant,
-        payload=args.payload, mass_scale=args.mass_scale))
+        payload=args.payload, mass_scale=args.mass_scale, viscous=args.viscous,
+        coulomb=args.coulomb, armature=args.armature))
     backend = announce_backend(args.backend)
     start = time.perf_counter()
     result = runner.run(experiment, progress=not args.quiet)

@@ -173,8 +173,9 @@ def claim_output_dir(out: str | Path, command: str, planned: Iterable[str], *,
 
 
 def add_plant_arguments(p: argparse.ArgumentParser) -> None:
-    """--plant, --payload, --mass-scale: the arm being controlled, which need not be the
-    design model (issue 11; `experiments.perturb`). Nothing of it reaches the controller."""
+    """--plant, --payload, --mass-scale, --viscous, --coulomb, --armature: the arm being
+    controlled, which need not be the design model (issue 11; `experiments.perturb`).
+    Nothing of it reaches the controller."""
     p.add_argument("--plant", metavar="ARM",
                    help="the arm being controlled (file or shipped name; default: the "
                         "paper's real arm for paper_2link_nominal, else ARM itself)")
@@ -182,6 +183,10 @@ def add_plant_arguments(p: argparse.ArgumentParser) -> None:
                    help="point mass at the plant's last link, kg (default 0)")
     p.add_argument("--mass-scale", type=float_argument, default=1.0,
                    help="every plant link's mass and inertia times this (default 1)")
+    for name, unit in (("viscous", "N m s/rad"), ("coulomb", "N m"), ("armature", "kg m^2")):
+        p.add_argument(f"--{name}", type=float_argument, nargs="+", metavar="VALUE",
+                       help=f"plant joint {name} {'friction ' if name != 'armature' else ''}"
+                            f"per joint, {unit} (default 0)")
 
 
 def centred_arms(model: object, plant: object | None) -> tuple[object, object, tuple[float, ...]]:

@@ -60,6 +60,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     step.add_argument("--velocity-filter", type=float, default=0.0, metavar="SECONDS",
                       help="time constant of the firmware's velocity filter the implicit "
                            "step is designed for (default 0: measured qd)")
+    step.add_argument("--sliding-time", type=float, default=0.0, metavar="SECONDS",
+                      help="the implicit robust term removes the predicted sliding error "
+                           "over this time (default 0: in one sample, deadbeat; for noisy "
+                           "sensors 0.003, docs/discrete-rmfc.md, Noise)")
     add_controller_arguments(p)
     add_force_argument(p)
     p.set_defaults(func=export_command)
@@ -78,8 +82,8 @@ def export_command(args: argparse.Namespace) -> int:
         qd_max=_per_joint(args.qd_max), dq_max=_per_joint(args.dq_max),
         discretisation=args.discretisation, effort=_per_joint(args.effort),
         effort_clamp=not args.no_effort_clamp, delay=args.delay,
-        velocity_filter=args.velocity_filter, vartheta_leak=args.vartheta_leak,
-        omega_min=_per_joint(args.omega_min)))
+        velocity_filter=args.velocity_filter, sliding_time=args.sliding_time,
+        vartheta_leak=args.vartheta_leak, omega_min=_per_joint(args.omega_min)))
     prepare_output_dir(args.out)  # a bad --out fails before the export's work
     report = export.export_report(args.arm, options, args.max_state_bytes)
     files = report.files

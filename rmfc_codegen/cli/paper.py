@@ -42,7 +42,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                         "period)")
     p.add_argument("--method", choices=CONTINUOUS_METHODS, default=presets.CONVERGED_METHOD,
                    help=f"integrator (default {presets.CONVERGED_METHOD}; ros2: linearly "
-                        "implicit in the tanh layer, twice as fast per step)")
+                        "implicit in the tanh layer; etd2: exponential in it, converged at "
+                        "1/64 ms, docs/exponential-layer.md)")
     p.add_argument("--step-study", action="store_true",
                    help="instead of the paper's run: the scenarios at --step, --step/2, "
                         "--step/4 and each figure's change when the step is halved "

@@ -59,10 +59,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                         "filtered backward difference (default: exact q, qd)")
     p.add_argument("--delay", type=int, default=0, metavar="SAMPLES",
                    help="computation delay in samples before tau applies (default 0)")
-    for name, unit in (("viscous", "N m s/rad"), ("coulomb", "N m"), ("armature", "kg m^2")):
-        p.add_argument(f"--{name}", type=float_argument, nargs="+", metavar="VALUE",
-                       help=f"plant joint {name} {'friction ' if name != 'armature' else ''}"
-                            f"per joint, {unit} (default 0)")
+    p.add_argument("--sliding-time", type=float_argument, default=None, metavar="SECONDS",
+                   help="the implicit robust term removes the predicted sliding error over "
+                        "this time (default: 0.003 with --noise, else 0: deadbeat; "
+                        "docs/discrete-rmfc.md, Noise)")
     add_controller_arguments(p)
     p.add_argument("--plant-solver", choices=PLANT_SOLVERS, default=None,
                    help="the derive plant between samples: rk4 (8 fixed steps a period; with "
@@ -107,7 +107,7 @@ def sampled_command(args: argparse.Namespace) -> int:
         effort_clamp=not args.no_effort_clamp, quantisation=args.quantisation,
         delay=args.delay, viscous=args.viscous, coulomb=args.coulomb,
         armature=args.armature, vartheta_leak=args.vartheta_leak, omega_min=args.omega_min,
-        plant_solver=args.plant_solver))
+        plant_solver=args.plant_solver, sliding_time=args.sliding_time))
     claim = None
     if args.out:
         claim = claim_output_dir(args.out, "sampled", writer.planned_files(

@@ -154,22 +154,29 @@ class PathFacts:
 
 def path_facts(dynamics: Any, path: ReferencePath, dist: Disturbance | None = None
                ) -> PathFacts:
-    """`PathFacts` of a derive Dynamics along `path` (disturbance of eq. 32 if given)."""
-    gs, fs, taus, zs = [], [], [], []
-    for t, q, qd, qdd in zip(path.t, path.qM, path.qdM, path.qddM, strict=True):
-        H = np.asarray(dynamics.mass_matrix(q), float)
-        bias = np.asarray(dynamics.coriolis(q, qd), float) + np.asarray(dynamics.gravity(q))
-        Hinv = np.linalg.inv(H)  # n <= 6: the whole inverse is needed (its diagonal is g)
-        tau = H @ qdd + bias
-        delta = np.zeros(len(q))
-        if dist is not None and dist.enabled:  # eq. 32, the production expression
-            delta = np.asarray(laws.disturbance(ca.DM(qd), t, dist, len(q)), float).ravel()
-        off = Hinv - np.diag(np.diag(Hinv))
-        gs.append(np.diag(Hinv))
-        fs.append(-Hinv @ bias)
-        taus.append(tau)
-        zs.append(off @ tau + Hinv @ delta)
-    return PathFacts(np.array(gs), np.array(fs), np.array(taus), np.array(zs))
+    """`PathFacts` of a derive Dynamics along `path` (disturbance of eq. 32 if given): its
+    H, C qd and g Functions mapped over every path sample at once (CasADi `map`), then
+    batched NumPy (n <= 6: the whole inverse of H is needed, its diagonal is g)."""
+    count, n = path.qM.shape
+    q, qd = path.qM.T, path.qdM.T  # n x K, the columns CasADi's map takes
+
+    def mapped(fn: ca.Function, *args: np.ndarray) -> np.ndarray:
+        return np.asarray(fn.map(count)(*args), dtype=float)
+
+    h = mapped(dynamics.H, q).reshape(n, count, n).transpose(1, 0, 2)  # K x n x n
+    bias = (mapped(dynamics.Cqd, q, qd) + mapped(dynamics.g, q)).T  # K x n
+    h_inv = np.linalg.inv(h)
+    tau = np.einsum("kij,kj->ki", h, path.qddM) + bias
+    delta = np.zeros((count, n))
+    if dist is not None and dist.enabled:  # eq. 32, the production expression
+        qs, ts = ca.MX.sym("qd", n), ca.MX.sym("t")
+        eq32 = ca.Function("eq32", [qs, ts], [laws.disturbance(qs, ts, dist, n)])
+        delta = mapped(eq32, qd, path.t[None, :]).T
+    g = np.diagonal(h_inv, axis1=1, axis2=2).copy()
+    off = h_inv - g[:, :, None] * np.eye(n)
+    f = -np.einsum("kij,kj->ki", h_inv, bias)
+    z = np.einsum("kij,kj->ki", off, tau) + np.einsum("kij,kj->ki", h_inv, delta)
+    return PathFacts(g, f, tau, z)
 
 
 def default_disturbance(facts: PathFacts) -> Disturbance:

@@ -249,9 +249,12 @@ def loop_source(files: dict[str, str], prefix: str, plant: PlantSource) -> expor
         sz_res=sz_res, sz_iw=sz_iw, sz_w=sz_w)
     cdef = host.cdef + (
         f"int {SYMBOL}_saturated_flag(void);\n"
+        f"long {SYMBOL}_box_count(void);\n"
         f"int {SYMBOL}_run({prefix}_state *state, long periods, double sample_time,\n"
         "    const double *x0, const double *noise, const double *effort, long delay,\n"
-        "    double *fifo, double *xs, double *taus, int *status);\n")
+        "    double *fifo, double *xs, double *taus, int *status,\n"
+        "    const double *box_lo, const double *box_hi, long box_count, double *box_max,\n"
+        "    double *varthetas);\n")
     source = host.source + "\n" + plant.c + "\n" + loop
     return export.HostSource(SYMBOL, source, cdef, "long long")
 
@@ -296,14 +299,18 @@ def exported_c_loop(model_arm: object, options: export.ExportOptions, theta0: np
 def run_c_loop(loop: CLoop, x0: np.ndarray, periods: int, sample_time: float,
                noise: np.ndarray | None = None, *, effort: np.ndarray | None = None,
                delay: int = 0, quantisation: int | None = None,
-               keep_saturated: bool = False) -> SampledRun:
+               keep_saturated: bool = False,
+               box: tuple[np.ndarray, np.ndarray] | None = None) -> SampledRun:
     """`sampled_loop.run(plant_fn, step, x0, periods, sample_time, noise)` with the step
     the package's (NAME_init with its defaults, then NAME_step per period at k = 0, 1, ...)
     and plant_fn the loop's plant, in one C call. `noise` (>= periods x 2n) is added to the
     measurement, row k over period k; tau is clamped to [-effort, effort] (where given)
     and applied `delay` samples late (0 before); `tau` records the applied torque. Status:
     the step's code, the NAME_SATURATED flag taken off unless `keep_saturated` (as
-    `sampled_loop.export_c_step_fn`). Quantisation is refused (not in the C loop)."""
+    `sampled_loop.export_c_step_fn`). Quantisation is refused (not in the C loop).
+    `box` (lower, upper of [theta; vartheta], M_theta x M_vartheta of eqs. 25-28): the run
+    also gives the largest distance of the package's theta and vartheta outside it after
+    any step (`box_violation`, one entry); vartheta after every step is always given."""
     n, ts = loop.n, float(sample_time)
     if quantisation is not None:
         raise ExperimentError("--quantisation: the C loop takes exact encoders; quantised "
@@ -340,14 +347,23 @@ def run_c_loop(loop: CLoop, x0: np.ndarray, periods: int, sample_time: float,
     def ptr(a: np.ndarray | None, ctype: str) -> object:
         return ffi.NULL if a is None else ffi.cast(ctype, ffi.from_buffer(a))
 
+    n_box = int(lib.sampled_c_loop_box_count())
+    lo, hi = ((np.full(n_box, -np.inf), np.full(n_box, np.inf)) if box is None else
+              (np.ascontiguousarray(b, dtype=float).ravel() for b in box))
+    if lo.size != n_box or hi.size != n_box:
+        raise ExperimentError(f"box: {lo.size} bounds, the package's theta and vartheta "
+                              f"have {n_box} entries")
+    box_max, varthetas = np.zeros(1), np.empty((periods + 1, n))
     rc = lib.sampled_c_loop_run(
         state, int(periods), ts, ptr(x, "double *"), ptr(nz, "double *"), ptr(lim, "double *"),
         int(delay), ptr(fifo, "double *"), ptr(xs, "double *"), ptr(taus, "double *"),
-        ptr(status, "int *"))
+        ptr(status, "int *"), ptr(lo, "double *"), ptr(hi, "double *"), n_box,
+        ptr(box_max, "double *"), ptr(varthetas, "double *"))
     if rc:
         raise ExperimentError("the C loop's plant function failed")
     status = status.astype(int)
     if not keep_saturated:
         status &= ~int(lib.sampled_c_loop_saturated_flag())
-    return SampledRun(np.arange(periods + 1) * ts, xs[:, :n], xs[:, n:], taus,
-                                   status)
+    return SampledRun(np.arange(periods + 1) * ts, xs[:, :n], xs[:, n:], taus, status,
+                      vartheta=varthetas,
+                      box_violation=None if box is None else box_max.copy())

@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 
 from rmfc_codegen.config import RMFCConfig
-from rmfc_codegen.discrete import DEFAULT_DISCRETISATION, DISCRETISATIONS
+from rmfc_codegen.discrete import DEFAULT_DISCRETISATION, DISCRETISATIONS, NOISY_SLIDING_TIME
 from rmfc_codegen.errors import ExperimentError
 
 # theta0 sources: "random" is the paper's draw (Section V: beta ~ U(-10, 10), omega ~ U(0, 2)
@@ -28,7 +28,7 @@ from rmfc_codegen.errors import ExperimentError
 # "nominal" is the least-squares fit to the design model (Remark 4, initialise.nominal_theta0).
 THETA0_SOURCES = ("random", "random-in-box", "nominal")
 CONTINUOUS_BACKENDS = ("vm", "integrator", "driver", "numpy")
-CONTINUOUS_METHODS = ("rk4", "ros2")  # simulate.METHODS
+CONTINUOUS_METHODS = ("rk4", "ros2", "etd2")  # simulate.METHODS
 SAMPLED_CONTROLLERS = ("exported", "casadi")
 # What integrates a sampled loop's plant: derive's own model by CVODES, or Pinocchio's ABA
 # (an engine that did not derive the controller's model; `derive.pinocchio_model`).
@@ -48,6 +48,7 @@ MAX_SAMPLED_HORIZON = 1e4  # s: `rmfc sampled`'s bound on the horizon
 SAMPLE_TIME_RANGE = (50e-6, 10e-3)
 MAX_COUNTS = 2**30
 MAX_DELAY = 100
+MAX_SLIDING = 1.0  # s: the largest --sliding-time
 
 
 @dataclass(frozen=True)
@@ -55,24 +56,30 @@ class Continuous:
     """The controller in continuous time with the plant: fixed steps of `step` s of
     `method` over the whole closed loop (plant, reference model, controller, adaptation), on
     `backend` (None: the fastest this installation offers, `runner.default_backend`).
-    method: one of CONTINUOUS_METHODS, "rk4" (classical RK4, every backend) or "ros2" (the
-    linearly implicit ROS2 of rmfc_codegen.stiff; backends "driver" and "vm"). tau_stats:
+    method: one of CONTINUOUS_METHODS, "rk4" (classical RK4, every backend), "ros2" (the
+    linearly implicit ROS2 of rmfc_codegen.stiff) or "etd2" (its exponential ETD2RK,
+    docs/exponential-layer.md); the last two on backends "driver" and "vm". tau_stats:
     also tau of eq. 15 at every step reduced per output period (mean, min, max) and its
-    total variation, so that no figure aliases the chatter (always with "ros2"; with "rk4"
-    on the driver at one more [tau; ghat] evaluation per step)."""
+    total variation, so that no figure aliases the chatter (always with "ros2" and "etd2";
+    with "rk4" on the driver at one more [tau; ghat] evaluation per step)."""
 
     step: float
     backend: str | None = None
     method: str = "rk4"
     tau_stats: bool = False
+    # the plant's joint friction (viscous N m s/rad, Coulomb N m) and armature (kg m^2), per
+    # joint, None: 0 (`perturb.JointTerms`, as `Sampled`'s; not with backend "numpy")
+    viscous: tuple[float, ...] | None = None
+    coulomb: tuple[float, ...] | None = None
+    armature: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.method not in CONTINUOUS_METHODS:
             raise ExperimentError(f"--method must be one of {', '.join(CONTINUOUS_METHODS)}; "
                                   f"got {self.method!r}")
-        if self.method == "ros2" and self.backend not in (None, "driver", "vm"):
-            raise ExperimentError(f"--method ros2 runs on the backends driver and vm, not "
-                                  f"{self.backend!r}")
+        if self.method != "rk4" and self.backend not in (None, "driver", "vm"):
+            raise ExperimentError(f"--method {self.method} runs on the backends driver and "
+                                  f"vm, not {self.backend!r}")
 
 
 @dataclass(frozen=True)
@@ -103,6 +110,10 @@ class Sampled:
     armature: tuple[float, ...] | None = None
     # one of PLANT_SOLVERS, None: `plant_solver_of`'s choice
     plant_solver: str | None = None
+    # s over which the implicit robust term removes the predicted sliding error (0: one
+    # sample, deadbeat); None: `discrete.NOISY_SLIDING_TIME` with measurement noise, else 0
+    # (`sliding_time_of`)
+    sliding_time: float | None = None
 
 
 @dataclass(frozen=True)
@@ -186,6 +197,24 @@ def plant_solver_of(loop: Sampled) -> str:
     return "rk4" if loop.controller == "exported" and not coulomb else "cvodes"
 
 
+def check_joint_terms(e: Experiment, loop: Continuous | Sampled) -> None:
+    """--viscous, --coulomb, --armature: n numbers >= 0 each, or None."""
+    for name in ("viscous", "coulomb", "armature"):
+        values = getattr(loop, name)
+        if values is not None and (len(values) != e.config.n or not all(
+                _is_number(v) and math.isfinite(v) and v >= 0 for v in values)):
+            raise ExperimentError(f"--{name}: {values!r} must be {e.config.n} numbers >= 0")
+
+
+def sliding_time_of(loop: Sampled, config: RMFCConfig) -> float:
+    """The loop's sliding time: `Sampled.sliding_time`, else the noisy sensors' design
+    (`discrete.NOISY_SLIDING_TIME`) when the configuration's measurement noise is on and
+    deadbeat (0) when it is off."""
+    if loop.sliding_time is not None:
+        return float(loop.sliding_time)
+    return NOISY_SLIDING_TIME if config.noise.enabled else 0.0
+
+
 def check_sampled_devices(e: Experiment, loop: Sampled) -> None:
     """The issue-11 fields of a sampled loop: discretisation, effort, quantisation, delay."""
     if discretisation_of(loop) not in DISCRETISATIONS:
@@ -195,18 +224,20 @@ def check_sampled_devices(e: Experiment, loop: Sampled) -> None:
                 _is_number(v) and math.isfinite(v) and v > 0 for v in loop.effort):
             raise ExperimentError(f"--effort: {loop.effort!r} must be {e.config.n} numbers "
                                   "> 0 (N m or N)")
+    check_joint_terms(e, loop)
     for name in ("viscous", "coulomb", "armature"):
-        values = getattr(loop, name)
-        if values is not None and (len(values) != e.config.n or not all(
-                _is_number(v) and math.isfinite(v) and v >= 0 for v in values)):
-            raise ExperimentError(f"--{name}: {values!r} must be {e.config.n} numbers >= 0")
-        if values is not None and any(values) and loop.plant_engine != "derive":
+        if getattr(loop, name) is not None and any(getattr(loop, name)) and (
+                loop.plant_engine != "derive"):
             raise ExperimentError(f"--{name} runs with --plant-engine derive")
     q = loop.quantisation
     if q is not None and not (isinstance(q, int) and not isinstance(q, bool)
                               and 2 <= q <= MAX_COUNTS):
         raise ExperimentError(f"--quantisation: {q!r} counts per revolution must be an "
                               f"integer in [2, {MAX_COUNTS}]")
+    st = loop.sliding_time
+    if st is not None and not (_is_number(st) and math.isfinite(st) and 0 <= st <= MAX_SLIDING):
+        raise ExperimentError(f"--sliding-time: {st!r} s must be a number in "
+                              f"[0, {MAX_SLIDING:g}] s")
     d = loop.delay
     if not (isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_DELAY):
         raise ExperimentError(f"--delay: {d!r} samples must be an integer in [0, {MAX_DELAY}]")
@@ -233,6 +264,11 @@ def check_experiment(experiment: Experiment) -> Experiment:
             raise ExperimentError(f"--backend must be one of {', '.join(CONTINUOUS_BACKENDS)};"
                                   f" got {loop.backend!r}")
         check_step(e.config, e.horizon, loop.step)
+        check_joint_terms(e, loop)
+        if loop.backend == "numpy" and any(
+                v is not None and any(v) for v in (loop.viscous, loop.coulomb, loop.armature)):
+            raise ExperimentError("--backend numpy: joint friction and armature (--viscous, "
+                                  "--coulomb, --armature) run on the CasADi backends")
     elif isinstance(loop, Sampled):
         check_horizon(e.horizon, MAX_SAMPLED_HORIZON)
         ts = loop.sample_time

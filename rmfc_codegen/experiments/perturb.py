@@ -14,9 +14,9 @@ derives model and plant separately).
 - `mass_scale`: every link's mass and inertia times the factor (centres of mass unchanged).
 
 Friction and rotor inertia change the plant's dynamics, not its link parameters:
-`JointTerms` (viscous, Coulomb, armature per joint) enter the sampled loop's plant as
-H(q) + diag(armature) and tau - viscous qd - coulomb tanh(qd / COULOMB_VELOCITY)
-(`plant_acceleration`, issue 11).
+`JointTerms` (viscous, Coulomb, armature per joint) enter the plant of the sampled loop and
+of the continuous closed loop alike as H(q) + diag(armature) and tau - viscous qd -
+coulomb tanh(qd / COULOMB_VELOCITY) (`plant_acceleration`, `plant_with_terms`; issue 11).
 """
 
 from __future__ import annotations
@@ -92,6 +92,22 @@ class JointTerms:
     viscous: tuple[float, ...]
     coulomb: tuple[float, ...]
     armature: tuple[float, ...]
+
+
+def joint_terms(loop: object, n: int) -> JointTerms | None:
+    """A loop's `viscous`, `coulomb` and `armature` fields (None: 0 on every joint) as
+    `JointTerms`, None when all are 0 (so an unperturbed run builds the plain plant)."""
+    values = [tuple(float(v) for v in (getattr(loop, k) or (0.0,) * n))
+              for k in ("viscous", "coulomb", "armature")]
+    return None if not any(any(v) for v in values) else JointTerms(*values)
+
+
+def plant_with_terms(dynamics: object, terms: JointTerms | None) -> object:
+    """The plant as `build.as_plant` takes it: `dynamics` itself without terms, else the
+    callable (q, qd, tau, t) -> `plant_acceleration` (the continuous closed loop's plant)."""
+    if terms is None:
+        return dynamics
+    return lambda q, qd, tau, t: plant_acceleration(dynamics, q, qd, tau, terms)
 
 
 def plant_acceleration(dynamics: object, q: ca.SX, qd: ca.SX, tau: ca.SX,

@@ -5,8 +5,8 @@
   q(0) = q_M(0) (spec Section 7); design model Table I's nominal arm, plant its real arm.
   `seed` draws the random theta0 and the "near" training points of the nominal fit, and
   the measurement noise (config.noise.seed is replaced by it), so one seed fixes a run to
-  the byte. Default: RK4 at CONVERGED_STEP (docs/open-parameters.md, "Integration step";
-  docs/step-study.md).
+  the byte. Default: CONVERGED_METHOD at CONVERGED_STEP (docs/step-study.md;
+  docs/open-parameters.md, "Integration step").
 - `arm_experiment`: any arm from its `ArmSetup` (the arm is its own design model and plant).
 - `sampled_experiment`: any arm, the exported step once per sample period.
 - `centred_arms`: the design model and the plant with their joints measured from where the
@@ -34,6 +34,7 @@ from rmfc_codegen.experiments.experiment import (
     check_seed,
     discretisation_of,
     plant_solver_of,
+    sliding_time_of,
 )
 from rmfc_codegen.experiments.perturb import perturbed_plant
 from rmfc_codegen.experiments.setup import ArmSetup
@@ -50,13 +51,17 @@ DEFAULT_SEED = 0
 # (experiments/campaign.py reads DEFAULT_STEP).
 RK4_FAST_STEP = 1.5625e-5
 DEFAULT_STEP = RK4_FAST_STEP
-# The converged step of `rmfc paper`, 1/256 ms with RK4: halving it changes no reported
-# figure (RMS per window, max |tau| and tau's total variation over every step) by more than
-# 1 % on the four scenarios (docs/step-study.md, `rmfc paper --step-study`). ROS2
-# (rmfc_codegen.stiff) is twice as fast per step and its RMS converges at 1/64 ms, but its
-# peak torque and total variation do not within 1 % at any affordable step.
-CONVERGED_STEP = 3.90625e-6
-CONVERGED_METHOD = "rk4"
+# The converged default of `rmfc paper`: ETD2 (rmfc_codegen.stiff, exponential on the tanh
+# layer's plant block, docs/exponential-layer.md) at 1/64 ms. Halving its step changes no
+# reported figure (RMS per window, max |tau| and tau's total variation over every step) by
+# more than 1 % on the four scenarios, and every figure is within 1 % of classical RK4 at
+# 1/256 ms, RK4's own converged step, which costs 4 times as many steps of twice the stages
+# (docs/step-study.md, `rmfc paper --step-study`). ROS2 converges the RMS at 1/64 ms but not
+# the peak torque or the variation.
+CONVERGED_STEP = 1.5625e-5
+CONVERGED_METHOD = "etd2"
+# RK4's converged step (the reference of the step study and of tests/test_exponential.py)
+RK4_CONVERGED_STEP = 3.90625e-6
 PAPER_MODEL, PAPER_PLANT = "paper_2link_nominal", "paper_2link"
 
 
@@ -108,12 +113,14 @@ def arm_experiment(setup: ArmSetup, *, horizon: float = DEFAULT_HORIZON,
                    theta0: str = "nominal", seed: int = 0, offset: float = 0.0,
                    backend: str | None = None, method: str = "rk4",
                    plant: object | None = None, payload: float = 0.0,
-                   mass_scale: float = 1.0) -> Experiment:
+                   mass_scale: float = 1.0, viscous: tuple[float, ...] | None = None,
+                   coulomb: tuple[float, ...] | None = None,
+                   armature: tuple[float, ...] | None = None) -> Experiment:
     """A continuous run of an arm's setup, named like the paper's scenarios
     ("<theta0>-<clean|noise>"), with tau's statistics over every step; theta0 "random"
     draws omega over its box (the scale-free reading for any arm), "nominal" fits the arm's
     own model. The plant: `plant` (None: the arm itself) with `perturbed_plant`'s payload in
-    kg and mass scale (issue 11; `rmfc simulate --plant` is for cli/arms.py to wire)."""
+    kg and mass scale, and joint friction and armature (`perturb.JointTerms`; issue 11)."""
     if theta0 not in ("nominal", "random"):
         raise ExperimentError(f"--theta0 = {theta0!r}: must be one of nominal, random")
     config = setup.config
@@ -124,10 +131,18 @@ def arm_experiment(setup: ArmSetup, *, horizon: float = DEFAULT_HORIZON,
         model=setup.arm, config=config,
         plant=perturbed_plant(base, payload_mass=payload, mass_scale=mass_scale),
         theta0="random-in-box" if theta0 == "random" else "nominal",
-        loop=Continuous(step=setup.step, backend=backend, method=method, tau_stats=True),
+        loop=Continuous(step=setup.step, backend=backend, method=method, tau_stats=True,
+                        **_terms(viscous, coulomb, armature)),
         horizon=horizon, seed=seed, offset=offset,
         perturbations=perturbation_record(payload, mass_scale),
     )
+
+
+def _terms(viscous: tuple[float, ...] | None, coulomb: tuple[float, ...] | None,
+           armature: tuple[float, ...] | None) -> dict:
+    """The loop fields of the plant's joint terms, as tuples of floats (None: 0)."""
+    return {k: None if v is None else tuple(float(x) for x in v)
+            for k, v in (("viscous", viscous), ("coulomb", coulomb), ("armature", armature))}
 
 
 def default_plant(model: object) -> object:
@@ -151,7 +166,8 @@ def sampled_experiment(arm: object, *, horizon: float = DEFAULT_HORIZON,
                        armature: tuple[float, ...] | None = None,
                        vartheta_leak: float = 0.0,
                        omega_min: tuple[float, ...] | None = None,
-                       plant_solver: str | None = None) -> Experiment:
+                       plant_solver: str | None = None,
+                       sliding_time: float | None = None) -> Experiment:
     """A sampled-data run designed on `arm` (the design model) with the controller the
     export would embed (`export.config_for`: the paper's numbers for the paper's arm, else
     the arm's own defaults), controlling `plant` (None: `default_plant`) perturbed by a
@@ -174,10 +190,8 @@ def sampled_experiment(arm: object, *, horizon: float = DEFAULT_HORIZON,
                    plant_engine=plant_engine, discretisation=discretisation,
                    effort=None if effort is None else tuple(float(v) for v in effort),
                    effort_clamp=effort_clamp, quantisation=quantisation, delay=delay,
-                   plant_solver=plant_solver,
-                   **{k: None if v is None else tuple(float(x) for x in v)
-                      for k, v in (("viscous", viscous), ("coulomb", coulomb),
-                                   ("armature", armature))})
+                   plant_solver=plant_solver, sliding_time=sliding_time,
+                   **_terms(viscous, coulomb, armature))
     return Experiment(name=name, model=arm, plant=plant_arm, config=config, theta0=theta0,
                       loop=loop, horizon=horizon, seed=seed, perturbations=perturbations)
 
@@ -221,12 +235,14 @@ def describe(experiment: Experiment) -> dict:
     """The run.json fields that say what ran: model, plant, loop, horizon, seed."""
     e = experiment
     loop = ({"loop": "continuous", "step": e.loop.step, "method": e.loop.method,
-             "backend": e.loop.backend}
+             "backend": e.loop.backend, "viscous": e.loop.viscous, "coulomb": e.loop.coulomb,
+             "armature": e.loop.armature}
             if isinstance(e.loop, Continuous) else
             {"loop": "sampled", "sample_time": e.loop.sample_time,
              "controller": e.loop.controller, "precision": e.loop.precision,
              "plant_engine": e.loop.plant_engine, "plant_solver": plant_solver_of(e.loop),
              "discretisation": discretisation_of(e.loop), "effort": e.loop.effort,
+             "sliding_time": sliding_time_of(e.loop, e.config),
              "effort_clamp": e.loop.effort_clamp, "quantisation": e.loop.quantisation,
              "delay": e.loop.delay, "viscous": e.loop.viscous, "coulomb": e.loop.coulomb,
              "armature": e.loop.armature})

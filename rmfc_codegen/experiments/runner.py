@@ -26,7 +26,7 @@ import derive
 from rmfc_codegen import build, initialise, reference_numpy, simulate
 from rmfc_codegen.design import random_theta0_in_box
 from rmfc_codegen.errors import ExperimentError
-from rmfc_codegen.experiments import metrics, sampled_loop
+from rmfc_codegen.experiments import metrics, perturb, sampled_loop
 from rmfc_codegen.experiments.experiment import (
     OUTPUT_PERIOD,
     Continuous,
@@ -97,11 +97,13 @@ def run_continuous(experiment: Experiment, theta0: np.ndarray, plant: object,
         x0[: e.config.n] += e.offset
         return reference_numpy.simulate_numpy(cl, x0, e.horizon, loop.step,
                                               noise_samples=samples, output_every=every)
+    # friction and armature make the plant a callable around derive's H, C qd and g
+    plant = perturb.plant_with_terms(plant, perturb.joint_terms(loop, e.config.n))
     cl = build.build_closed_loop(e.config, plant)
     q0 = np.asarray(e.config.reference.q0, dtype=float) + e.offset
     x0 = build.initial_state(cl, theta0, q0=q0)
-    # tau's statistics come with ROS2, and with RK4 where the driver can record every step
-    stats = loop.tau_stats and (loop.method == "ros2" or backend == "driver")
+    # tau's statistics come with ROS2 and ETD2, and with RK4 where the driver records every step
+    stats = loop.tau_stats and (loop.method != "rk4" or backend == "driver")
     return simulate.simulate(cl, x0, e.horizon, loop.step, noise_samples=samples, theta0=theta0,
                              backend=backend, output_every=every, progress=progress,
                              method=loop.method, plant=plant, tau_stats=stats,

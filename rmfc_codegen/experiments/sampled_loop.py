@@ -37,8 +37,9 @@ from rmfc_codegen.experiments.experiment import (
     Sampled,
     discretisation_of,
     plant_solver_of,
+    sliding_time_of,
 )
-from rmfc_codegen.experiments.perturb import JointTerms, plant_acceleration
+from rmfc_codegen.experiments.perturb import JointTerms, joint_terms, plant_acceleration
 
 # CVODES tolerances of the plant: tight enough that the plant's own error (about 1e-8 rad
 # over 20 s) is far below the torque chatter; both controllers share the plant Function, so
@@ -280,16 +281,9 @@ class SampledTrajectory:
     effort: np.ndarray | None = None  # the limits tau was clamped to (None: no clamp)
 
 
-def joint_terms(loop: Sampled, n: int) -> JointTerms | None:
-    """The loop's friction and armature as `perturb.JointTerms` (None when all are 0)."""
-    values = [tuple(float(v) for v in (getattr(loop, k) or (0.0,) * n))
-              for k in ("viscous", "coulomb", "armature")]
-    return None if not any(any(v) for v in values) else JointTerms(*values)
-
-
-def lag_factor(delay: int, filter_samples: float) -> float:
+def lag_factor(delay: int, filter_samples: float, sliding: float = 1.0) -> float:
     """`discrete.lag_factor` (there, so that the exported C computes the same factor)."""
-    return discrete.lag_factor(delay, filter_samples)
+    return discrete.lag_factor(delay, filter_samples, sliding)
 
 
 def design_coupling(controller: object, model_arm: object) -> float:
@@ -373,7 +367,8 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
         coupling = 1.0
         if scheme == "implicit":
             coupling = design_coupling(controller, e.model) * lag_factor(
-                loop.delay, sensors.VELOCITY_FILTER_TIME / ts if loop.quantisation else 0.0)
+                loop.delay, sensors.VELOCITY_FILTER_TIME / ts if loop.quantisation else 0.0,
+                discrete.sliding_samples(sliding_time_of(loop, config), ts))
         devices = Devices(scheme, effort, loop.quantisation, loop.delay, coupling)
         result = casadi_run(controller, plant_fn, theta0, x0, periods, ts, noise, devices)
     else:
@@ -383,13 +378,18 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
             effort=None if effort is None else tuple(float(v) for v in effort),
             effort_clamp=effort is not None,
             vartheta_leak=config.adaptation.vartheta_leak,
+            sliding_time=sliding_time_of(loop, config),
             omega_min=config.adaptation.omega_min))
         # the runner's theta0 is the package's (same source, seed and design model): reuse
         # it; the package's rho is the design model's (`export.step_coupling`), as above;
         # the package clamps tau itself (its SATURATED flag is not a failure)
         if in_c:
+            # the box of eqs. 25-28 itself: the step's clamp widens it by eps_theta
+            lower, upper = discrete.step_box(controller)
+            eps = config.adaptation.eps_theta
             result = c_loop.run_c_loop(c_loop.exported_c_loop(
-                e.model, options, theta0, plant, config, terms=terms), x0, periods, ts, noise)
+                e.model, options, theta0, plant, config, terms=terms), x0, periods, ts, noise,
+                box=(lower + eps, upper - eps))
         else:
             files = c_loop.cached_package(e.model, f"{e.model.name}.toml", options, theta0)
             host = export.HostController(files, options.prefix)

@@ -84,6 +84,9 @@ class ExportOptions:
     effort_clamp: bool = True
     delay: int = 0
     velocity_filter: float = 0.0
+    # the time over which the implicit robust term removes the predicted sliding error (0:
+    # one sample, deadbeat; `discrete.NOISY_SLIDING_TIME` for noisy sensors)
+    sliding_time: float = 0.0
     # Long runs under noise (docs/discrete-rmfc.md "Long runs"): vartheta's leakage
     # (`config.VARTHETA_LEAK`, 0: the paper's law) and the omega box's lower bound per joint
     # (None: the design's, `config.Adaptation.omega_min` / `design.defaults`).
@@ -148,6 +151,10 @@ def validate_options(options: ExportOptions) -> ExportOptions:
     f = options.velocity_filter
     if not (_is_real(f) and math.isfinite(f) and 0 <= f <= MAX_FILTER_TIME):
         raise ExportOptionsError(f"--velocity-filter: {f!r} s must be a number in "
+                                 f"[0, {MAX_FILTER_TIME:g}] s")
+    st = options.sliding_time
+    if not (_is_real(st) and math.isfinite(st) and 0 <= st <= MAX_FILTER_TIME):
+        raise ExportOptionsError(f"--sliding-time: {st!r} s must be a number in "
                                  f"[0, {MAX_FILTER_TIME:g}] s")
     leak = options.vartheta_leak
     if not (_is_real(leak) and math.isfinite(leak) and 0 <= leak <= MAX_VARTHETA_LEAK):

@@ -140,7 +140,7 @@ def effort_limits(arm: object, options: ExportOptions) -> tuple[float, ...] | No
 def step_coupling(arm: object, controller: object, options: ExportOptions) -> float:
     """rho of the implicit step (`discrete.design_coupling` of the arm's own model, the
     design model, along the controller's reference) times `discrete.lag_factor` of the
-    declared delay and velocity filter; 1 for the explicit step (unused)."""
+    declared delay, velocity filter and sliding time; 1 for the explicit step (unused)."""
     if options.discretisation != "implicit":
         return 1.0
     ts = float(options.sample_time)
@@ -150,7 +150,8 @@ def step_coupling(arm: object, controller: object, options: ExportOptions) -> fl
         raise ExportOptionsError(f"arm: the mass matrix is singular along the reference "
                                  f"path ({exc}), so the implicit step has no coupling; "
                                  "--discretisation explicit needs none") from None
-    return rho * discrete.lag_factor(options.delay, float(options.velocity_filter) / ts)
+    return rho * discrete.lag_factor(options.delay, float(options.velocity_filter) / ts,
+                                     discrete.sliding_samples(float(options.sliding_time), ts))
 
 
 def options_digest(arm: object, config: RMFCConfig, options: ExportOptions,
