@@ -1,6 +1,6 @@
-"""The paper's scenarios with the old default (classical RK4 at 1/64 ms, records only), the
-new converged default (RK4 at presets.CONVERGED_STEP = 1/256 ms, with tau's statistics over
-every step, as `rmfc paper` runs it) and ROS2 (rmfc_codegen.stiff, linearly implicit in the
+"""The paper's scenarios with the old default (classical RK4 at 1/64 ms, records only), RK4's
+converged step (1/256 ms, with tau's statistics over every step, `rmfc paper`'s default
+before ETD2) and ROS2 (rmfc_codegen.stiff, linearly implicit in the
 tanh layer, its compiled loop gated by the dead zone) at 1/64, 1/128 and 1/256 ms, side by
 side in one process on the C driver: wall time of each run (compilation outside the clock)
 and its figures (RMS of q - q_M per window, max |tau| and tau's total variation per second,
