@@ -36,21 +36,28 @@ TAYLOR_DEGREE = 12
 SQUARINGS = 8
 THETA_MAX = 0.5
 NORM_MAX = 2.0**SQUARINGS * THETA_MAX
+# Up to this order of L (2n, n joints) `etd_factors` is unrolled SX (straight-line C, the
+# fastest for the paper arm's 4 x 4); above it MX, whose products generate loops: for a
+# 6-joint arm's 12 x 12 the unrolled factors are 108 000 instructions, 2.5 MB of C and 2.5
+# minutes of gcc -O2, the MX ones a few kB.
+MAX_UNROLLED_ORDER = 6
 
 
-def phi_blocks(a: ca.SX, squarings: int = SQUARINGS,
-               degree: int = TAYLOR_DEGREE) -> tuple[ca.SX, ca.SX, ca.SX]:
-    """(e^A, phi_1(A), phi_2(A)) of a square SX matrix A by scaling and squaring of the
-    augmented matrix's block form (module docstring)."""
+def phi_blocks(a: ca.SX | ca.MX, squarings: int = SQUARINGS,
+               degree: int = TAYLOR_DEGREE) -> tuple:
+    """(e^A, phi_1(A), phi_2(A)) of a square SX or MX matrix A by scaling and squaring of
+    the augmented matrix's block form (module docstring)."""
+    kind = type(a)
     m = a.shape[0]
     tau = 2.0**-squarings
     a_s = tau * a
-    powers = [ca.SX.eye(m)]
+    powers = [kind.eye(m)]
     for _ in range(degree):
         powers.append(ca.mtimes(powers[-1], a_s))
-    def series(k: int) -> ca.SX:  # sum_j (tau A)^j / (j + k)!, j + k <= degree
+
+    def series(k: int) -> ca.SX | ca.MX:  # sum_j (tau A)^j / (j + k)!, j + k <= degree
         return sum((powers[j] / math.factorial(j + k) for j in range(degree + 1 - k)),
-                   ca.SX.zeros(m, m))
+                   kind.zeros(m, m))
     e, x, y = series(0), tau * series(1), tau**2 * series(2)
     for _ in range(squarings):
         e, x, y = ca.mtimes(e, e), ca.mtimes(e, x) + x, ca.mtimes(e, y) + tau * x + y
@@ -58,18 +65,20 @@ def phi_blocks(a: ca.SX, squarings: int = SQUARINGS,
     return e, x, y
 
 
-def plant_matrix(a: ca.SX, d: ca.SX, b: ca.SX) -> ca.SX:
+def plant_matrix(a: ca.SX | ca.MX, d: ca.SX | ca.MX, b: ca.SX | ca.MX) -> ca.SX | ca.MX:
     """L = [[0, I], [B diag(a), B diag(d)]], the plant block of the closed loop's Jacobian
     through eq. 15's robust term (`stiff.stiff_terms` gives a, d, B)."""
-    n = a.shape[0]
-    return ca.vertcat(ca.horzcat(ca.SX.zeros(n, n), ca.SX.eye(n)),
+    n, kind = a.shape[0], type(a)
+    return ca.vertcat(ca.horzcat(kind.zeros(n, n), kind.eye(n)),
                       ca.horzcat(ca.mtimes(b, ca.diag(a)), ca.mtimes(b, ca.diag(d))))
 
 
 def etd_factors(n: int, step: float, name: str = "etd_factors") -> ca.Function:
-    """(a, d, B) -> (phi_1(h L), phi_2(h L)), each 2n x 2n (L: `plant_matrix`)."""
-    a, d = ca.SX.sym("a", n), ca.SX.sym("d", n)
-    b = ca.SX.sym("B", n, n)
+    """(a, d, B) -> (phi_1(h L), phi_2(h L)), each 2n x 2n (L: `plant_matrix`); unrolled SX
+    up to MAX_UNROLLED_ORDER, MX above it."""
+    kind = ca.SX if 2 * n <= MAX_UNROLLED_ORDER else ca.MX
+    a, d = kind.sym("a", n), kind.sym("d", n)
+    b = kind.sym("B", n, n)
     _, p1, p2 = phi_blocks(step * plant_matrix(a, d, b))
     return ca.Function(name, [a, d, b], [p1, p2], ["a", "d", "B"], ["phi1", "phi2"])
 

@@ -17,7 +17,7 @@ import scipy.linalg
 import derive
 from rmfc_codegen import build, exponential, initialise, simulate, stiff
 from rmfc_codegen.config import paper_config
-from rmfc_codegen.experiments import presets
+from rmfc_codegen.experiments import presets, runner, setup
 from rmfc_codegen.generate import generate
 from rmfc_codegen.run_plan import make_plan
 
@@ -283,3 +283,52 @@ def test_split_etd2_run_equals_vm_to_the_loops_rounding():
         a, b = getattr(runs["split"], field), getattr(runs["vm"], field)
         spread = np.max(np.abs(getattr(runs["nudged"], field) - a))
         assert np.max(np.abs(a - b)) <= 10 * spread + 1e-12 * max(1.0, np.abs(b).max()), field
+
+
+def test_simulate_defaults_to_etd2_capped_at_the_converged_step():
+    """`rmfc simulate`'s default is the converged method at the arm's step or
+    CONVERGED_STEP if smaller; RK4 on the backends that cannot run it; a given step stays."""
+    assert presets.simulate_method_step(None, None, 2e-4, step_given=False) == (
+        presets.CONVERGED_METHOD, presets.CONVERGED_STEP)
+    assert presets.simulate_method_step(None, "driver", 1e-5, step_given=False) == (
+        presets.CONVERGED_METHOD, 1e-5)
+    assert presets.simulate_method_step(None, "numpy", 2e-4, step_given=False) == ("rk4", 2e-4)
+    assert presets.simulate_method_step(None, None, 2e-4, step_given=True) == (
+        presets.CONVERGED_METHOD, 2e-4)
+
+
+def test_halving_etd2_on_a_three_link_arm_changes_no_figure_by_one_percent():
+    """planar_3link (per-joint rule base, its own design defaults), 0-1 s from its
+    nominal theta0: ETD2 at 1/64 ms against 1/128 ms, RMS, max |tau| and tau's total
+    variation within 1 % (docs/step-study.md, "Other arms": over 2 s 0.50 %, where RK4 at
+    1/256 ms is still 26 % off in max |tau|)."""
+    arm = derive.shipped_arm("planar_3link")
+    base = setup.setup_for(arm)
+    figures = []
+    for step in (presets.CONVERGED_STEP, presets.CONVERGED_STEP / 2):
+        e = presets.arm_experiment(replace(base, step=step), horizon=1.0,
+                                   theta0="nominal", method="etd2", backend="driver")
+        r = runner.run(e)
+        figures.append(np.concatenate([r.summary["rms"]["0-2"], r.summary["max_tau"],
+                                       np.asarray(r.trajectory.tau_tv)]))
+    change = np.abs(figures[0] - figures[1]) / np.abs(figures[1])
+    assert change.max() < 0.01, change
+
+
+def test_unrolled_and_looped_factors_agree():
+    """`etd_factors` is SX up to MAX_UNROLLED_ORDER and MX above; both are phi_1, phi_2 of
+    the augmented matrix's exponential (SciPy's expm), here for 2 and 6 joints."""
+    rng = np.random.default_rng(5)
+    for n in (2, 6):
+        h = presets.CONVERGED_STEP
+        a, d = -rng.uniform(0, 3e5, n), -rng.uniform(0, 3e5, n)
+        b = rng.normal(size=(n, n))
+        b = b @ b.T + n * np.eye(n)
+        p1, p2 = (np.asarray(v) for v in exponential.etd_factors(n, h)(a, d, b))
+        m = 2 * n
+        aug = np.zeros((3 * m, 3 * m))
+        aug[:m, :m] = h * np.asarray(exponential.plant_matrix(ca.DM(a), ca.DM(d), ca.DM(b)))
+        aug[:m, m:2 * m], aug[m:2 * m, 2 * m:] = np.eye(m), np.eye(m)
+        e = scipy.linalg.expm(aug)
+        np.testing.assert_allclose(p1, e[:m, m:2 * m], rtol=0, atol=1e-12 * np.abs(p1).max())
+        np.testing.assert_allclose(p2, e[:m, 2 * m:], rtol=0, atol=1e-12 * np.abs(p2).max())

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 
 from rmfc_codegen.cli import guards
 from rmfc_codegen.cli.common import (
@@ -54,7 +55,8 @@ def _common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-disturbance", action="store_true",
                    help="no disturbance (default: eq. 32's kind, scaled to the arm)")
     p.add_argument("--step", type=float_argument, default=None,
-                   help="RK4 step in s (default: chosen from the robust term's size)")
+                   help="integration step in s (default: chosen from the robust term's "
+                        "size, at most 1.5625e-05 with etd2)")
     p.add_argument("--seed", type=int, default=0, help="theta0 and noise seed (default 0)")
     p.add_argument("--vartheta-factor", type=float_argument, default=VARTHETA_FACTOR, metavar="F",
                    help=f"vartheta0 = F max |z_i| / phi (default {VARTHETA_FACTOR}, spec "
@@ -89,10 +91,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                      help="start the plant at q_M(0) + OFFSET on every joint (default 0)")
     sim.add_argument("--backend", choices=CONTINUOUS_BACKENDS, default=None,
                      help="vm, integrator, driver or numpy (default: the fastest available)")
-    sim.add_argument("--method", choices=CONTINUOUS_METHODS, default="rk4",
-                     help="integrator: rk4 (default), ros2 (linearly implicit in the tanh "
-                          "layer) or etd2 (exponential in it); the last two on backends "
-                          "driver and vm")
+    sim.add_argument("--method", choices=CONTINUOUS_METHODS, default=None,
+                     help=f"integrator: etd2 (exponential in the tanh layer, converged; "
+                          f"default on the backends driver and vm, at the arm's step or "
+                          f"{presets.CONVERGED_STEP:g} s if smaller), rk4 (default on numpy "
+                          f"and integrator) or ros2 (linearly implicit in the layer)")
     add_plant_arguments(sim)
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     add_force_argument(sim)
@@ -155,9 +158,11 @@ def simulate_command(args: argparse.Namespace) -> int:
     model, plant, zeros = centred_arms(arm, presets.default_plant(arm) if plant is None else plant)
     arm_setup = _setup_from(args, model, name)
     guards.check_offset(args.offset, arm_setup.ranges)
+    method, step = presets.simulate_method_step(args.method, args.backend, arm_setup.step,
+                                                step_given=args.step is not None)
     experiment = check_experiment(presets.arm_experiment(
-        arm_setup, horizon=args.horizon, theta0=args.theta0, seed=args.seed,
-        offset=args.offset, backend=args.backend, method=args.method, plant=plant,
+        replace(arm_setup, step=step), horizon=args.horizon, theta0=args.theta0,
+        seed=args.seed, offset=args.offset, backend=args.backend, method=method, plant=plant,
         payload=args.payload, mass_scale=args.mass_scale, viscous=args.viscous,
         coulomb=args.coulomb, armature=args.armature))
     backend = announce_backend(args.backend)

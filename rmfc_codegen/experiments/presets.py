@@ -138,6 +138,20 @@ def arm_experiment(setup: ArmSetup, *, horizon: float = DEFAULT_HORIZON,
     )
 
 
+def simulate_method_step(method: str | None, backend: str | None, arm_step: float, *,
+                         step_given: bool) -> tuple[str, float]:
+    """`rmfc simulate`'s integrator and step: `method` if given, else CONVERGED_METHOD on
+    the backends that run it (driver, vm; the default) and RK4 on the others; an arm's
+    default step (`design.default_step`, sized for RK4's robust term) is capped at
+    CONVERGED_STEP for CONVERGED_METHOD, where it is converged (docs/step-study.md, "Other
+    arms"); a given step is kept."""
+    if method is None:
+        method = CONVERGED_METHOD if backend in (None, "driver", "vm") else "rk4"
+    if method == CONVERGED_METHOD and not step_given:
+        return method, min(arm_step, CONVERGED_STEP)
+    return method, arm_step
+
+
 def _terms(viscous: tuple[float, ...] | None, coulomb: tuple[float, ...] | None,
            armature: tuple[float, ...] | None) -> dict:
     """The loop fields of the plant's joint terms, as tuples of floats (None: 0)."""
