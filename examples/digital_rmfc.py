@@ -76,21 +76,31 @@ def continuous_rms(folder: Path) -> dict[str, list[float]]:
     return out
 
 
-def acceptance(rate: int, runs: dict, cont: dict | None) -> str:
-    """One line: the issue's criteria at this rate."""
+def criteria(rate: int, runs: dict, cont: dict | None) -> dict:
+    """The issue's criteria at this rate: the worst 10-20 s RMS over its bound (None without
+    continuous figures or a 10-20 s window), whether nominal theta0 beats random over 2-10 s
+    with and without noise, the least explicit / implicit ratio of tau's total variation
+    (None without explicit runs)."""
     imp = {sc: runs[(rate, sc, "implicit")] for sc in SCENARIOS}
-    parts = []
+    worst = tv = None
     if cont is not None and imp["random-clean"]["rms"]["10-20"] is not None:
         worst = max(r / max(2 * c, RMS_FLOOR) for sc in SCENARIOS
                     for r, c in zip(imp[sc]["rms"]["10-20"], cont[sc], strict=True))
-        parts.append(f"worst 10-20 s RMS / bound {worst:.2f}")
     beats = all(max(imp[f"nominal-{k}"]["rms"]["2-10"][j] / imp[f"random-{k}"]["rms"]["2-10"][j]
                     for j in range(2)) < 1 for k in ("clean", "noise"))
-    parts.append(f"nominal beats random 2-10 s: {'yes' if beats else 'no'}")
     if (rate, "random-clean", "explicit") in runs:
-        ratios = [e / i for sc in SCENARIOS for e, i in zip(
-            runs[(rate, sc, "explicit")]["tau_tv_per_s"], imp[sc]["tau_tv_per_s"], strict=True)]
-        parts.append(f"explicit / implicit tau TV at least {min(ratios):.1f}")
+        tv = min(e / i for sc in SCENARIOS for e, i in zip(
+            runs[(rate, sc, "explicit")]["tau_tv_per_s"], imp[sc]["tau_tv_per_s"], strict=True))
+    return {"worst": worst, "beats": beats, "tv_ratio": tv}
+
+
+def acceptance(rate: int, runs: dict, cont: dict | None) -> str:
+    """One line: `criteria` at this rate."""
+    c = criteria(rate, runs, cont)
+    parts = [] if c["worst"] is None else [f"worst 10-20 s RMS / bound {c['worst']:.2f}"]
+    parts.append(f"nominal beats random 2-10 s: {'yes' if c['beats'] else 'no'}")
+    if c["tv_ratio"] is not None:
+        parts.append(f"explicit / implicit tau TV at least {c['tv_ratio']:.1f}")
     return f"{rate} Hz: " + "; ".join(parts)
 
 
@@ -112,9 +122,9 @@ def main(argv: list[str] | None = None) -> int:
                 got = {sc: run(sc, rate, "implicit", seed) for sc in SCENARIOS}
                 runs.update({(rate, sc, "implicit"): s for sc, s in got.items()})
                 cells = " | ".join(pair(got[sc]["rms"]["10-20"], ".4f") for sc in SCENARIOS)
-                parts = acceptance(rate, runs, cont).split(": ", 1)[1].split("; ")
-                beats = parts[-1].split(": ")[-1]
-                worst = f" {parts[0].split()[-1]} |" if cont else ""
+                c = criteria(rate, runs, cont)
+                worst = f" {c['worst']:.2f} |" if cont else ""
+                beats = "yes" if c["beats"] else "no"
                 print(f"| {seed} | {rate} Hz | {cells} | {beats} |{worst}", flush=True)
     else:
         payload = 0.0 if args.table == "main" else PAYLOAD

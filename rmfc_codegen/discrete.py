@@ -54,6 +54,7 @@ DISTURBANCE_GAIN = 0.3
 # it, `rmfc export-c --sliding-time` (default 0: deadbeat) and `--sliding-time` of `rmfc
 # sampled` set it (docs/discrete-rmfc.md, "Noise").
 NOISY_SLIDING_TIME = 3e-3
+MAX_SLIDING_TIME = 1.0  # s: the largest sliding time an option takes
 # Where `coupling_factor` looks for the design model's largest coupling: the reference path
 # over its first DESIGN_SPAN s (the span of the nominal fit's training points, Remark 4) at
 # DESIGN_PERIOD.
@@ -203,19 +204,25 @@ def anti_windup(tau: ca.MX, effort: np.ndarray | None) -> tuple[ca.MX, ca.MX]:
     return applied, ca.fabs(tau) <= limit
 
 
-def step_box(controller: object) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper) of [theta; vartheta] that each step clamps to: every box of eqs. 25,
-    27, 28 widened by eps_theta (the band the continuous projection keeps, spec Section 4),
-    the bounds of `export.sampled_step`'s clamp."""
+def parameter_box(controller: object, widen: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of [theta; vartheta], entry by entry: the boxes M_theta x M_vartheta of
+    eqs. 25, 27, 28, each widened by `widen` on both sides."""
     ad, rules = controller.config.adaptation, controller.rules
     lower, upper = [], []
     for i in range(controller.n):
         for (lo, hi), count in zip(laws.parameter_boxes(ad, i), (rules, rules + 1),
                                    strict=True):
-            lower.append(np.full(count, lo - ad.eps_theta))
-            upper.append(np.full(count, hi + ad.eps_theta))
-    vmax = np.asarray(ad.vartheta_max, dtype=float) + ad.eps_theta
+            lower.append(np.full(count, lo - widen))
+            upper.append(np.full(count, hi + widen))
+    vmax = np.asarray(ad.vartheta_max, dtype=float) + widen
     return np.concatenate([*lower, -vmax]), np.concatenate([*upper, vmax])
+
+
+def step_box(controller: object) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of [theta; vartheta] that each step clamps to: every box of eqs. 25,
+    27, 28 widened by eps_theta (the band the continuous projection keeps, spec Section 4),
+    the bounds of `export.sampled_step`'s clamp."""
+    return parameter_box(controller, controller.config.adaptation.eps_theta)
 
 
 def reference_step(reference: ca.Function, qm: ca.MX, qdm: ca.MX, t: ca.MX,

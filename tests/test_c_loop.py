@@ -150,20 +150,25 @@ def test_rk4_plant_is_the_cvodes_plant_over_one_period(setup, terms):
         assert np.all(np.abs(a - b) <= 10.0 * bound), (x, p, np.abs(a - b) / bound)
 
 
+def _count_calls(monkeypatch, module: object, name: str) -> list:
+    """`module.name` wrapped to record its calls (the returned list) and then run."""
+    calls, real = [], getattr(module, name)
+
+    def counted(*args):
+        calls.append(args)
+        return real(*args)
+
+    monkeypatch.setattr(module, name, counted)
+    return calls
+
+
 def test_package_cache_returns_the_same_bytes_once_generated(setup, tmp_path, monkeypatch):
     """A miss generates through `export.export_package` once, the bytes of an independent
     generation (the fixture's, another cache); later calls read the entry back byte for
     byte and do not generate; a different theta0 (1 ulp) is a new key; a damaged entry is
     a miss, never read."""
     s = setup
-    calls = []
-    real = export.export_package
-
-    def counted(*args):
-        calls.append(args)
-        return real(*args)
-
-    monkeypatch.setattr(export, "export_package", counted)
+    calls = _count_calls(monkeypatch, export, "export_package")
     args = (s["e"].model, "paper_2link_nominal.toml", s["options"], s["theta0"])
     first = c_loop.cached_package(*args, cache=tmp_path)
     again = c_loop.cached_package(*args, cache=tmp_path)
@@ -182,14 +187,7 @@ def test_plant_cache_is_the_generated_plant_once(setup, tmp_path, monkeypatch):
     """`cached_plant_source` is `plant_source(plant_rk4(...))` to the byte, generated on a
     miss only; another substep count or friction term is another key."""
     s = setup
-    calls = []
-    real = c_loop.plant_rk4
-
-    def counted(*args):
-        calls.append(args)
-        return real(*args)
-
-    monkeypatch.setattr(c_loop, "plant_rk4", counted)
+    calls = _count_calls(monkeypatch, c_loop, "plant_rk4")
     args = (s["plant"], s["e"].config, TS)
     first = c_loop.cached_plant_source(*args, cache=tmp_path)
     again = c_loop.cached_plant_source(*args, cache=tmp_path)

@@ -15,7 +15,7 @@ import derive
 from rmfc_codegen import discrete
 from rmfc_codegen.cli import main
 from rmfc_codegen.errors import ExperimentError
-from rmfc_codegen.experiments import metrics, presets, runner, sampled_loop, sensors
+from rmfc_codegen.experiments import metrics, presets, runner, sensors
 from rmfc_codegen.experiments.experiment import check_experiment, sliding_time_of
 from rmfc_codegen.experiments.perturb import (
     COULOMB_VELOCITY,
@@ -187,13 +187,13 @@ def test_sampled_out_writes_the_issue_11_summary_without_nan(tmp_path, capsys):
 
 
 def test_lag_factor_slows_the_implicit_term_for_delay_and_filter():
-    assert sampled_loop.lag_factor(0, 0.0) == 1.0
-    assert sampled_loop.lag_factor(1, 0.0) == 3.0  # a = 1/3 < 2 sin(pi / 6) = 1
-    assert sampled_loop.lag_factor(0, 2.0) == 3.0  # T_f = 2 ms at 1 kHz
+    assert discrete.lag_factor(0, 0.0) == 1.0
+    assert discrete.lag_factor(1, 0.0) == 3.0  # a = 1/3 < 2 sin(pi / 6) = 1
+    assert discrete.lag_factor(0, 2.0) == 3.0  # T_f = 2 ms at 1 kHz
     for d in range(1, 6):  # the deadbeat fraction stays below the delay's stability bound
         for m in (1.0, 3.0):
             bound = 2 * np.sin(np.pi / (2 * (2 * d + 1)))
-            assert 1 / sampled_loop.lag_factor(d, 0.0, m) < bound
+            assert 1 / discrete.lag_factor(d, 0.0, m) < bound
 
 
 def test_sliding_time_spreads_the_robust_term_with_noisy_sensors():

@@ -12,6 +12,7 @@ from rmfc_codegen.cli.common import (
     claim_output_dir,
     prepare_output_dir,
 )
+from rmfc_codegen.discrete import NOISY_SLIDING_TIME
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -63,7 +64,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     step.add_argument("--sliding-time", type=float, default=0.0, metavar="SECONDS",
                       help="the implicit robust term removes the predicted sliding error "
                            "over this time (default 0: in one sample, deadbeat; for noisy "
-                           "sensors 0.003, docs/discrete-rmfc.md, Noise)")
+                           f"sensors {NOISY_SLIDING_TIME:g}, docs/discrete-rmfc.md, Noise)")
     add_controller_arguments(p)
     add_force_argument(p)
     p.set_defaults(func=export_command)

@@ -16,6 +16,7 @@ from rmfc_codegen.cli.common import (
     float_argument,
     load_arm_argument,
 )
+from rmfc_codegen.discrete import NOISY_SLIDING_TIME
 from rmfc_codegen.experiments import presets, runner, writer
 from rmfc_codegen.experiments.experiment import (
     DEFAULT_DISCRETISATION,
@@ -61,8 +62,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="computation delay in samples before tau applies (default 0)")
     p.add_argument("--sliding-time", type=float_argument, default=None, metavar="SECONDS",
                    help="the implicit robust term removes the predicted sliding error over "
-                        "this time (default: 0.003 with --noise, else 0: deadbeat; "
-                        "docs/discrete-rmfc.md, Noise)")
+                        f"this time (default: {NOISY_SLIDING_TIME:g} with --noise, else 0: "
+                        "deadbeat; docs/discrete-rmfc.md, Noise)")
     add_controller_arguments(p)
     p.add_argument("--plant-solver", choices=PLANT_SOLVERS, default=None,
                    help="the derive plant between samples: rk4 (8 fixed steps a period; with "

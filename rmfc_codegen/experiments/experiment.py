@@ -19,7 +19,12 @@ import math
 from dataclasses import dataclass
 
 from rmfc_codegen.config import RMFCConfig
-from rmfc_codegen.discrete import DEFAULT_DISCRETISATION, DISCRETISATIONS, NOISY_SLIDING_TIME
+from rmfc_codegen.discrete import (
+    DEFAULT_DISCRETISATION,
+    DISCRETISATIONS,
+    MAX_SLIDING_TIME,
+    NOISY_SLIDING_TIME,
+)
 from rmfc_codegen.errors import ExperimentError
 
 # theta0 sources: "random" is the paper's draw (Section V: beta ~ U(-10, 10), omega ~ U(0, 2)
@@ -48,7 +53,6 @@ MAX_SAMPLED_HORIZON = 1e4  # s: `rmfc sampled`'s bound on the horizon
 SAMPLE_TIME_RANGE = (50e-6, 10e-3)
 MAX_COUNTS = 2**30
 MAX_DELAY = 100
-MAX_SLIDING = 1.0  # s: the largest --sliding-time
 
 
 @dataclass(frozen=True)
@@ -235,9 +239,10 @@ def check_sampled_devices(e: Experiment, loop: Sampled) -> None:
         raise ExperimentError(f"--quantisation: {q!r} counts per revolution must be an "
                               f"integer in [2, {MAX_COUNTS}]")
     st = loop.sliding_time
-    if st is not None and not (_is_number(st) and math.isfinite(st) and 0 <= st <= MAX_SLIDING):
+    if st is not None and not (_is_number(st) and math.isfinite(st)
+                               and 0 <= st <= MAX_SLIDING_TIME):
         raise ExperimentError(f"--sliding-time: {st!r} s must be a number in "
-                              f"[0, {MAX_SLIDING:g}] s")
+                              f"[0, {MAX_SLIDING_TIME:g}] s")
     d = loop.delay
     if not (isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_DELAY):
         raise ExperimentError(f"--delay: {d!r} samples must be an integer in [0, {MAX_DELAY}]")

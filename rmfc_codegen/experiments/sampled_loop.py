@@ -281,11 +281,6 @@ class SampledTrajectory:
     effort: np.ndarray | None = None  # the limits tau was clamped to (None: no clamp)
 
 
-def lag_factor(delay: int, filter_samples: float, sliding: float = 1.0) -> float:
-    """`discrete.lag_factor` (there, so that the exported C computes the same factor)."""
-    return discrete.lag_factor(delay, filter_samples, sliding)
-
-
 def design_coupling(controller: object, model_arm: object) -> float:
     """`discrete.design_coupling` of the design model (never the plant)."""
     return discrete.design_coupling(controller, derive.derive_dynamics(model_arm).H)
@@ -366,7 +361,7 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
     if loop.controller == "casadi":
         coupling = 1.0
         if scheme == "implicit":
-            coupling = design_coupling(controller, e.model) * lag_factor(
+            coupling = design_coupling(controller, e.model) * discrete.lag_factor(
                 loop.delay, sensors.VELOCITY_FILTER_TIME / ts if loop.quantisation else 0.0,
                 discrete.sliding_samples(sliding_time_of(loop, config), ts))
         devices = Devices(scheme, effort, loop.quantisation, loop.delay, coupling)
@@ -384,12 +379,10 @@ def run_sampled(experiment: Experiment, theta0: np.ndarray, plant: object) -> Sa
         # it; the package's rho is the design model's (`export.step_coupling`), as above;
         # the package clamps tau itself (its SATURATED flag is not a failure)
         if in_c:
-            # the box of eqs. 25-28 itself: the step's clamp widens it by eps_theta
-            lower, upper = discrete.step_box(controller)
-            eps = config.adaptation.eps_theta
+            # the box of eqs. 25-28 itself (the step clamps into it widened by eps_theta)
             result = c_loop.run_c_loop(c_loop.exported_c_loop(
                 e.model, options, theta0, plant, config, terms=terms), x0, periods, ts, noise,
-                box=(lower + eps, upper - eps))
+                box=discrete.parameter_box(controller))
         else:
             files = c_loop.cached_package(e.model, f"{e.model.name}.toml", options, theta0)
             host = export.HostController(files, options.prefix)

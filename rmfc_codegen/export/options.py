@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass
 
 from rmfc_codegen.config import RULE_BASES
-from rmfc_codegen.discrete import DEFAULT_DISCRETISATION, DISCRETISATIONS
+from rmfc_codegen.discrete import DEFAULT_DISCRETISATION, DISCRETISATIONS, MAX_SLIDING_TIME
 from rmfc_codegen.errors import ExportOptionsError
 from rmfc_codegen.export.names import prefix_problem
 
@@ -148,23 +148,21 @@ def validate_options(options: ExportOptions) -> ExportOptions:
     d = options.delay
     if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= MAX_DELAY:
         raise ExportOptionsError(f"--delay: {d!r} samples must be an integer in [0, {MAX_DELAY}]")
-    f = options.velocity_filter
-    if not (_is_real(f) and math.isfinite(f) and 0 <= f <= MAX_FILTER_TIME):
-        raise ExportOptionsError(f"--velocity-filter: {f!r} s must be a number in "
-                                 f"[0, {MAX_FILTER_TIME:g}] s")
-    st = options.sliding_time
-    if not (_is_real(st) and math.isfinite(st) and 0 <= st <= MAX_FILTER_TIME):
-        raise ExportOptionsError(f"--sliding-time: {st!r} s must be a number in "
-                                 f"[0, {MAX_FILTER_TIME:g}] s")
-    leak = options.vartheta_leak
-    if not (_is_real(leak) and math.isfinite(leak) and 0 <= leak <= MAX_VARTHETA_LEAK):
-        raise ExportOptionsError(f"--vartheta-leak: {leak!r} must be a number in "
-                                 f"[0, {MAX_VARTHETA_LEAK:g}] 1/s")
+    _check_range("--velocity-filter", options.velocity_filter, MAX_FILTER_TIME, "s")
+    _check_range("--sliding-time", options.sliding_time, MAX_SLIDING_TIME, "s")
+    _check_range("--vartheta-leak", options.vartheta_leak, MAX_VARTHETA_LEAK, "1/s")
     if options.omega_min is not None and not (len(options.omega_min) > 0 and all(
             _is_real(v) and math.isfinite(v) and v > 0 for v in options.omega_min)):
         raise ExportOptionsError(f"--omega-min: {options.omega_min!r} must be finite numbers "
                                  "> 0, one per joint")
     return options
+
+
+def _check_range(option: str, value: object, upper: float, unit: str) -> None:
+    """A finite real in [0, upper], else one message naming the option and the range."""
+    if not (_is_real(value) and math.isfinite(value) and 0 <= value <= upper):
+        raise ExportOptionsError(f"{option}: {value!r} {unit} must be a number in "
+                                 f"[0, {upper:g}] {unit}")
 
 
 def _is_real(x: object) -> bool:
