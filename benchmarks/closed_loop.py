@@ -24,17 +24,17 @@ Backends:
                   reference_numpy.rhs to 1e-12 relative at random states first)
 In the adapting regime (a) and (b) run `--short` seconds (their rate is what is compared).
 Each backend runs once untimed on a short horizon first (compiling, JIT), then the horizon is
-timed, best of --repeat (one run in the full regime). Rates and ratios use CPU time of this
+timed, best of --repeat (NumPy: one run). Rates and ratios use CPU time of this
 process (the machine is shared; wall is printed too). Operations executed per evaluation are
 counted for the driver on what it runs (`driver_ops`: the SX expansion of
-`<p>_rule_memberships` and `<p>_rhs_sums`, its C loops of firing strengths, rule sums, rule
-rates, RK4 sums and box check by the per-entry counts in rmfc_codegen.driver), for the
-Numba peer from its loop bodies (numba_loop.numba_ops), both with the fraction of
-(evaluation, joint) pairs that adapt; and the minimum any implementation of these
-equations executes (`minimum_ops`). The peak is one core's, measured by a small generated C
-kernel (FMA, vectorised, in registers), the sqrt rate by a vectorised pass; "best possible"
-is Numba's time over the longer of the minimum operations at that peak and phi's square
-roots at that rate. The last line is one JSON object.
+`<p>_rule_memberships` and `<p>_rhs_sums`, and its C loops by the per-entry counts in
+rmfc_codegen.driver: the firing strengths, the rule sums' dots (a fused multiply-add counts
+2) and phi, the rule rates of omega, the linear stages of beta, the RK4 sums and the box
+check), for the Numba peer from its loop bodies (numba_loop.numba_ops), both with the
+fraction of (evaluation, joint) pairs that adapt. The peak is one core's, measured by a small
+generated C kernel (FMA, vectorised, its operands in registers); next to it the rate of the
+rule sums' main work alone, four dot products over 625 entries in cache (FMA, one load per
+multiply-add: bound by the loads, not the FMA units). The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -67,6 +67,7 @@ from rmfc_codegen.experiments.experiment import OUTPUT_PERIOD  # noqa: E402
 AGREE_COMPILED = 1e-9  # max |q difference| among vm, integrator, driver
 AGREE_NUMPY = 1e-7  # ... and the NumPy baseline, the Numba peer
 RHS_NUMBA = 1e-12  # Numba rhs against reference_numpy.rhs, relative
+ORDER_PROBE = "driver, sums in 4 lanes"  # the full run's scale for another summation order
 
 PEAK_SOURCE = """
 /* Twelve independent chains of a multiply-add on vectors of W/8 doubles, held in registers
@@ -94,20 +95,30 @@ double peak_kernel##W(long long iters) { \\
 PEAK(32)
 PEAK(64)
 
-/* reps passes of sqrt over n doubles, as the rule sums take phi's (vectorised by
-   -fvect-cost-model=dynamic); x[0] moves by a tiny amount between passes, so that each one
-   is computed. */
-void sqrt_passes(double* restrict x, double* restrict y, long long n, long long reps) {
-  long long i, r;
+/* reps passes of four dot products of n doubles with one shared vector (the rule sums'
+   beta_i . mu, omega_i . mu for two joints), 8 lanes each, with fused multiply-adds. */
+double dot_passes(const double* restrict x, const double* restrict m, long long n,
+    long long reps) {
+  typedef double vd __attribute__((vector_size(64)));
+  long long i, r, l;
+  double s = 0;
   for (r = 0; r < reps; ++r) {
-    for (i = 0; i < n; ++i) y[i] = sqrt(x[i]);
-    x[0] += y[n - 1] * 1e-30;
+    vd a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0}, v;
+    for (i = 0; i + 8 <= n; i += 8) {
+      __builtin_memcpy(&v, m + i, 64);
+      vd b0, b1, b2, b3;
+      __builtin_memcpy(&b0, x + i, 64); __builtin_memcpy(&b1, x + n + i, 64);
+      __builtin_memcpy(&b2, x + 2 * n + i, 64); __builtin_memcpy(&b3, x + 3 * n + i, 64);
+      a0 += b0 * v; a1 += b1 * v; a2 += b2 * v; a3 += b3 * v;
+    }
+    for (l = 0; l < 8; ++l) s += a0[l] + a1[l] + a2[l] + a3[l];
   }
+  return s;
 }
 """
 PEAK_CDEF = """double peak_kernel32(long long iters);
 double peak_kernel64(long long iters);
-void sqrt_passes(double* x, double* y, long long n, long long reps);"""
+double dot_passes(const double* x, const double* m, long long n, long long reps);"""
 
 
 def rhs_operations(rhs: ca.Function) -> tuple[int, dict[str, int]]:
@@ -122,59 +133,33 @@ def rhs_operations(rhs: ca.Function) -> tuple[int, dict[str, int]]:
     return sum(counts.values()), dict(counts.most_common())
 
 
-def driver_ops(cl, ops_of: dict, adapting: float) -> tuple[float, float]:
+def driver_ops(cl, ops_of: dict, adapting: float, any_adapting: float) -> tuple[float, float]:
     """(operations the driver executes per evaluation, what it executes without the
-    per-joint adaptation) when a fraction `adapting` of the (evaluation, joint) pairs adapts.
-    Split driver (`driver.driver_source` with rule blocks): rule_memberships and rhs_sums
-    (SX counts), the firing strengths and rule sums in C, the RK4 sums of the ungated
-    entries; per adapting joint the C rate, RK4 and box passes over its theta span
-    (driver.*_OPS_* constants)."""
+    per-joint adaptation) when a fraction `adapting` of the (evaluation, joint) pairs adapts
+    and a fraction `any_adapting` of the evaluations has some joint adapting. Split driver
+    (`driver.driver_source` with rule blocks): rule_memberships and rhs_sums (SX counts), R
+    (the firing strengths' product over all inputs but the first), the rule sums' dots and
+    phi (`driver.phi_operations`; the few rules past PHI_SPLIT not counted), the RK4 sums of
+    the ungated entries; per evaluation with a joint adapting the firing strengths mu; per
+    adapting joint its beta part in linear stages, its omega part's rates and RK4 sums and its
+    box check (driver.*_OPS_* constants; beta is inside its box in these runs)."""
     n, rules = cl.config.n, cl.controller.rules
     nx, nt = cl.n_x, cl.n_p
     if cl.rule_blocks:
         groups = {b.mu_start: b.memberships for b in cl.rule_blocks}
-        sums = rules * (len(groups) * drv.SUM_OPS_PER_STRENGTH
-                        + 2 * n * drv.SUM_OPS_PER_DOT_ENTRY)
-        sums += sum(drv.firing_products(m) for m in groups.values())
+        sums = rules * 2 * n * drv.SUM_OPS_PER_DOT_ENTRY
+        sums += sum(drv.firing_products(m[1:]) + drv.phi_operations(m) for m in groups.values())
         still = (ops_of["rule_memberships"] + sums + ops_of["rhs_sums"]
                  + drv.RK4_OPS_PER_ENTRY_STEP * (nx - nt) / 4)
-        per_joint = (nt / n) * (drv.RATE_OPS_PER_ENTRY + (drv.RK4_OPS_PER_ENTRY_STEP
-                                                          + drv.BOX_OPS_PER_ENTRY_STEP) / 4)
-        return still + adapting * n * per_joint, still
+        strengths = rules * len(groups)
+        per_joint = (rules * drv.LINEAR_OPS_PER_ENTRY_STEP / 4
+                     + (rules + 1) * (drv.RATE_OPS_PER_ENTRY + drv.RK4_OPS_PER_ENTRY_STEP / 4)
+                     + (nt / n) * drv.BOX_OPS_PER_ENTRY_STEP / 4)
+        return still + any_adapting * strengths + adapting * n * per_joint, still
     still = ops_of["gates"] + ops_of["rhs_still"] + drv.RK4_OPS_PER_ENTRY_STEP * (nx - nt) / 4
     full = (ops_of["gates"] + ops_of["rhs"] + drv.RK4_OPS_PER_ENTRY_STEP * nx / 4
             + ops_of["box_violation"] / 4)
     return (1 - adapting) * still + adapting * full, still
-
-
-# The operations no implementation of these equations (every stage forming theta's stage
-# values, as RK4 of the closed loop does) can leave out, per evaluation: per membership
-# (x - c)^2 / w and exp (4); the firing strengths' products (one per entry of each partial
-# Kronecker product); per rule phi's m - m m, sqrt and add (4; the fmax of a value >= 0 is
-# not needed) and a multiply-add per dot (2 each, 2n dots); the scalar laws and the plant
-# (as few as the Numba peer's, numba_loop.NUMBA_SCALAR_OPS); the RK4 sums (13 per entry and
-# step) of q, qd, qM, qdM, vartheta. Per adapting joint and theta entry: the raw rate
-# m a - b (v - v0) (4), the test that the entry is inside its box (|v - mid| > half: 3; the
-# projection's factor is then 0), the RK4 sums (13 per step) and the box check's max, min
-# (2 per step).
-MIN_MEMBERSHIP_OPS = 4
-MIN_PHI_OPS_PER_RULE = 4
-MIN_DOT_OPS_PER_RULE = 2
-MIN_RATE_OPS_PER_ENTRY = 4 + 3
-
-
-def minimum_ops(cl, adapting: float, scalar_ops: int) -> float:
-    """Per evaluation, the operations above for this closed loop (labels per input, rules,
-    n, n_x) when a fraction `adapting` of the (evaluation, joint) pairs adapts."""
-    n, rules = cl.config.n, cl.controller.rules
-    counts = [lab.count for lab in cl.config.labels]
-    products = sum(int(np.prod(counts[: k + 1])) for k in range(1, len(counts)))
-    base = (MIN_MEMBERSHIP_OPS * sum(counts) + products
-            + rules * (MIN_PHI_OPS_PER_RULE + 2 * n * MIN_DOT_OPS_PER_RULE) + scalar_ops
-            + drv.RK4_OPS_PER_ENTRY_STEP * (cl.n_x - cl.n_p) / 4)
-    per_joint = (cl.n_p / n) * (MIN_RATE_OPS_PER_ENTRY + (drv.RK4_OPS_PER_ENTRY_STEP
-                                                          + drv.BOX_OPS_PER_ENTRY_STEP) / 4)
-    return base + adapting * n * per_joint
 
 
 def _peak_library():
@@ -205,14 +190,15 @@ def core_peak(seconds: float = 0.3) -> float:
     return max(rates)
 
 
-def sqrt_rate(seconds: float = 0.3, n: int = 625) -> float:
-    """Square roots per second of one core, vectorised, on n doubles in cache (phi's)."""
+def dot_rate(seconds: float = 0.3, n: int = 625) -> float:
+    """Floating-point operations per second of one core on four dot products of n doubles
+    in cache with one shared vector (PEAK_SOURCE's dot_passes: a multiply-add counts 2)."""
     peak = _peak_library()
-    x = np.linspace(0.1, 0.25, n)
-    y = np.empty(n)
-    px, py = (peak.ffi.cast("double*", a.ctypes.data) for a in (x, y))
-    reps, best = _calibrated(lambda r: peak.lib.sqrt_passes(px, py, n, r), seconds)
-    return n * reps / best
+    rng = np.random.default_rng(0)
+    x, m = rng.uniform(size=4 * n), rng.uniform(size=n)
+    px, pm = (peak.ffi.cast("double*", a.ctypes.data) for a in (x, m))
+    reps, best = _calibrated(lambda r: peak.lib.dot_passes(px, pm, n, r), seconds)
+    return 2 * 4 * (n - n % 8) * reps / best
 
 
 def matmul_peak(n: int = 768) -> float:
@@ -287,9 +273,10 @@ def main(argv: list[str] | None = None) -> dict:
           f"(4 rhs evaluations per step), records every {every} steps")
     print(f"compiled flags: {' '.join(compile.simulation_flags())}")
     peak1 = core_peak()
-    sqrt1 = sqrt_rate()
+    dots1 = dot_rate()
     print(f"one-core peak (generated C kernel, FMA in registers): {peak1 / 1e9:.1f} Gflop/s; "
-          f"vectorised sqrt: {sqrt1 / 1e9:.2f} G/s", flush=True)
+          f"four dot products of 625 in cache (one load a multiply-add): "
+          f"{dots1 / 1e9:.1f} Gflop/s", flush=True)
 
     regimes = [("dead zone", paper, 2.0), ("adapting", _adapting(paper), 2.0)]
     if not args.no_full:
@@ -334,7 +321,7 @@ def main(argv: list[str] | None = None) -> dict:
             fn = fns.get(name) or run_backend(name)
             h = args.short if short and name in ("numpy", "vm") else horizon
             fn(10 * step if name == "numpy" else min(h, 0.1))
-            rep = 1 if name == "numpy" or regime == "full" else args.repeat
+            rep = 1 if name == "numpy" else args.repeat
             runs[name] = (h, *_timed(fn, h, rep))
             print(f"  {name:10s} {h:5.2f} s simulated: {runs[name][1]:7.2f} s wall, "
                   f"{runs[name][2]:7.2f} s CPU", flush=True)
@@ -348,13 +335,19 @@ def main(argv: list[str] | None = None) -> dict:
                 qb = np.asarray(runs[name][3].q)
                 dq[name] = float(np.max(np.abs(qb - qd_[: len(qb)])))
         if regime == "full":
-            # over 20 s the adapting loop amplifies rounding: the driver against itself from
-            # q1(0) + 1 ulp is the scale a different summation order is judged on
-            x_eps = np.asarray(x0, dtype=float).copy()
-            x_eps[0] = np.nextafter(x_eps[0], np.inf)
-            tr_eps = simulate.simulate(cl, x_eps, horizon, step, theta0=theta0,
-                                       backend="driver", output_every=every, progress=False)
-            dq["driver q1(0) + 1 ulp"] = float(np.max(np.abs(np.asarray(tr_eps.q) - qd_)))
+            # over 20 s the adapting loop amplifies rounding: the driver against itself with
+            # its rule sums in 4 lanes instead of 8 (another summation order, as Numba's is)
+            # is the scale a different order is judged on. (One ulp of q1(0) is no probe:
+            # rounding can absorb it, and then both runs are the same bits.)
+            other = dataclasses.replace(cl)  # compiled anew
+            lanes, drv.SUM_LANES = drv.SUM_LANES, 4
+            try:
+                compiled_closed_loop(other)
+            finally:
+                drv.SUM_LANES = lanes
+            tr_4 = simulate.simulate(other, x0, horizon, step, backend="driver",
+                                     output_every=every, progress=False)
+            dq[ORDER_PROBE] = float(np.max(np.abs(np.asarray(tr_4.q) - qd_)))
         s_max = _s_max(ncl, runs["driver"][3])
         steps = round(horizon / step)
         evals = 4 * steps
@@ -362,29 +355,22 @@ def main(argv: list[str] | None = None) -> dict:
         # (evaluation, joint) pairs adapting, Numba's count (the driver's trajectory is the
         # same up to rounding)
         joint_frac = loop.joint_evaluations_adapting / (config.n * evals)
-        ops, _ = driver_ops(cl, ops_of, joint_frac)
+        ops, _ = driver_ops(cl, ops_of, joint_frac, frac)
         ops_nb = nl.numba_ops(cl.controller.rules, cl.controller.n_theta, cl.n_x, config.n,
                               joint_frac)
-        ops_min = minimum_ops(cl, joint_frac, nl.NUMBA_SCALAR_OPS)
         own = {"driver": ops, "numba": ops_nb}
         print("  max |s_i| over the driver's records: "
               + ", ".join(f"{v:.3g} (d0 {d:g})" for v, d in zip(s_max, config.adaptation.d0,
                                                                  strict=True))
               + f"; evaluations with a joint adapting: {frac:.1%} (joint evaluations "
               f"{joint_frac:.1%}); operations per evaluation: driver {ops:.0f}, Numba "
-              f"{ops_nb:.0f}, minimum {ops_min:.0f}")
+              f"{ops_nb:.0f}")
         print("  max |q - q_driver|: " + ", ".join(f"{k} {v:.1e}" for k, v in dq.items()))
         base = runs["numpy"][2] / runs["numpy"][0] if "numpy" in runs else None
-        # the best any implementation of these operations could do: all of them at the peak
         numba_rate = 4 * round(runs["numba"][0] / step) / runs["numba"][2]
-        # at least the minimum operations at the peak, and at least phi's square roots at
-        # the sqrt unit's rate (the two overlap at best)
-        sqrts = cl.controller.rules * len({b.mu_start for b in cl.rule_blocks} or {0})
-        t_min = max(ops_min / peak1, sqrts / sqrt1)
-        best_ratio = 1 / (t_min * numba_rate)  # Numba's time over that time
+        driver_rate = 4 * round(runs["driver"][0] / step) / runs["driver"][2]
         rres = {"horizon_s": horizon, "ops_per_eval": ops, "numba_ops_per_eval": ops_nb,
-                "min_ops_per_eval": ops_min, "adapting_fraction": frac,
-                "adapting_joint_fraction": joint_frac, "best_possible_numba_over_c": best_ratio,
+                "adapting_fraction": frac, "adapting_joint_fraction": joint_frac,
                 "max_dq_vs_driver": dq, "s_max": list(s_max)}
         for name, (h, wall, cpu, _) in runs.items():
             rate = 4 * round(h / step) / cpu
@@ -395,11 +381,9 @@ def main(argv: list[str] | None = None) -> dict:
             rres[name] = {"simulated_s": h, "wall_s": wall, "cpu_s": cpu, "evals_per_s": rate,
                           "x_from_peak": peak1 / (rate * mine)}
         rres["driver_over_numba_cpu"] = runs["driver"][2] / runs["numba"][2]
-        print(f"  per evaluation: Numba takes {1e6 / numba_rate:.2f} us (its {ops_nb:.0f} "
-              f"operations at peak: {ops_nb / peak1 * 1e6:.2f} us); the minimum {ops_min:.0f} "
-              f"operations at peak {ops_min / peak1 * 1e6:.2f} us, phi's {sqrts} square roots "
-              f"{sqrts / sqrt1 * 1e6:.2f} us: no C driver can be more than {best_ratio:.1f}x "
-              f"faster than Numba here")
+        print(f"  per evaluation: driver {1e6 / driver_rate:.2f} us ({ops:.0f} operations at "
+              f"the peak: {ops / peak1 * 1e6:.2f} us), Numba {1e6 / numba_rate:.2f} us "
+              f"({ops_nb:.0f} at the peak: {ops_nb / peak1 * 1e6:.2f} us)")
         result["regimes"][regime] = rres
 
     print()
@@ -422,20 +406,16 @@ def main(argv: list[str] | None = None) -> dict:
           f"{ops_of['box_violation']} (per step that moved theta), rule_memberships "
           f"{ops_of['rule_memberships']}, rhs_sums {ops_of['rhs_sums']} (the split driver's, "
           f"plus its C loops: driver.*_OPS_*); one-core peak {peak1 / 1e9:.1f} Gflop/s")
-    print("best possible Numba CPU / C CPU (minimum operations at the peak, phi's sqrt at its "
-          "rate): " + ", ".join(
-        f"{k} {v['best_possible_numba_over_c']:.2f}" for k, v in result["regimes"].items())
-        + " (the target needs >= 2)")
     ok = all(v["max_dq_vs_driver"].get(k, 0.0) <= AGREE_COMPILED
              for v in result["regimes"].values() for k in ("vm", "integrator"))
     ok = ok and all(v["max_dq_vs_driver"].get(k, 0.0)
-                    <= max(AGREE_NUMPY, 10 * v["max_dq_vs_driver"].get("driver q1(0) + 1 ulp", 0))
+                    <= max(AGREE_NUMPY, 10 * v["max_dq_vs_driver"].get(ORDER_PROBE, 0))
                     for v in result["regimes"].values() for k in ("numpy", "numba"))
     print(f"agreement {'OK' if ok else 'FAILED'} (max |q difference| against the driver "
           f"<= {AGREE_COMPILED:g} for vm, integrator; <= {AGREE_NUMPY:g} for numpy, numba, or "
-          f"10 times the driver's own 1-ulp sensitivity over the full run; "
+          f"over the full run 10 times the driver's own change with its sums in 4 lanes; "
           f"Numba rhs <= {RHS_NUMBA:g} relative: {rhs_err:.1e})")
-    result.update({"step_s": step, "core_peak_flops": peak1, "sqrt_per_s": sqrt1, "ops": ops_of,
+    result.update({"step_s": step, "core_peak_flops": peak1, "dot_flops": dots1, "ops": ops_of,
                    "numba_rhs_rel_err": rhs_err, "agree": ok})
     print(json.dumps(result))
     return result

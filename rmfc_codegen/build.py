@@ -243,7 +243,8 @@ class ClosedLoop:
     # rule_memberships(x, t, noise, p) -> the membership degrees of every input a rule reads
     # (eq. 4), stacked (the driver forms the firing strengths from them);
     # rhs_sums(x, t, noise, p, sums) -> [xdot outside the gated spans (as rhs_still);
-    # per joint (a_beta, b_beta, a_omega, b_omega) (`laws.adaptation_gains`); the gates],
+    # per joint (a_beta, b_beta, a_omega, b_omega) (`laws.adaptation_gains`); the gates;
+    # tau; ghat (a record at the stage's state takes them instead of calling tau_ghat)],
     # sums = [beta_i . mu_i (n); omega_i[:N] . mu_i (n); phi_i (n)]; one `RuleBlock` per
     # joint says where its rules sit.
     rule_memberships: ca.Function | None = None
@@ -389,7 +390,7 @@ def _split_functions(
              for g in adaptation_gains(gates[i], terms.s[i], terms.tau[i], ad, i)]
     qdd = accel(q, qd, terms.tau + disturbance(qd, t, config.disturbance, n), t)
     _, qddm = reference_model(qm, qdm, t, config.reference)
-    rest = ca.vertcat(qd, qdd, qdm, qddm, vartheta_dot, *gains, *gates)
+    rest = ca.vertcat(qd, qdd, qdm, qddm, vartheta_dot, *gains, *gates, terms.tau, terms.ghat)
     rhs_sums = ca.Function("rhs_sums", [x, t, noise, theta0, sums], [rest],
                            names_in + ["sums"], ["rest"])
     mu_start = [sum(m.numel() for m in distinct[:j]) for j in range(len(distinct))]

@@ -53,8 +53,12 @@ DEFAULT_FLAGS: tuple[str, ...] = ("-O2",)
 # -fno-math-errno (sqrt inline; CasADi never reads errno), -fvect-cost-model=dynamic (loops
 # with run-time alias checks), -march=native (AVX), -ffp-contract=off (no fused multiply-add,
 # so the arithmetic stays the virtual machine's, bit for bit). ~5x faster at n = 2.
+# -fpeel-loops: gcc then unrolls the driver's short loops over its SUM_LANES partial sums,
+# which keeps the sums in registers (at plain -O2 they went through memory on every entry:
+# the paper arm's rule sums 0.35 against 0.17 us); no effect on a result.
 FAST_FLAGS: tuple[str, ...] = (
     "-O2", "-fno-math-errno", "-fvect-cost-model=dynamic", "-march=native", "-ffp-contract=off",
+    "-fpeel-loops",
 )
 CACHE_ENV = "RMFC_CACHE_DIR"
 FLAGS_ENV = "RMFC_CFLAGS"

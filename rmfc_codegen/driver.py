@@ -8,20 +8,24 @@ increments are exactly 0): it leaves out only additions of exact zeros.
 
 How a stage is evaluated: with the closed loop's split
 (`build.ClosedLoop.rule_memberships`, `rhs_sums`, `rule_blocks`; the default) as
-`<prefix>_rule_memberships`, the firing strengths (their Kronecker products) and the rule
-sums in C, the sums in `SUM_LANES` lanes, `<prefix>_rhs_sums` (the rest of xdot, the
-adaptation's gains, the gates), then for each open gate one C loop over the joint's rules
-that forms theta_dot (`laws.parameter_derivative` operation for operation) and the RK4 sums
-with it, and the box violation in C. The sums' order is the only difference from the VM: the driver
-agrees with it to rounding (1e-12 relative on a step; over a run, to the loop's own
-sensitivity to one ulp), not bit for bit. Without the split: `<prefix>_gates` and
-`<prefix>_rhs` / `<prefix>_rhs_still`, the VM's bits exactly.
+`<prefix>_rule_memberships`, then in C the rule sums (the dots over the product R of the
+memberships of all inputs but the first, in `SUM_LANES` lanes, and phi without a square root
+per rule, `PHI_SPLIT`), `<prefix>_rhs_sums` (the rest of xdot, the adaptation's gains, the
+gates, tau and ghat for the records), then for each open gate the firing strengths and one C
+loop over the joint's rules that forms theta_dot (`laws.parameter_derivative` operation for
+operation, the projection left out where it is provably inactive, `RAW_SLACK`) and the RK4
+sums with it; a beta part provably inside its box goes through the step in closed form
+instead (`LINEAR_STAGES`); the box violation in C. The sums' order and phi's form are the
+only differences from the VM: the driver agrees with it to rounding (1e-12 relative on a
+step; over a run, to the loop's own sensitivity to one ulp), not bit for bit. Without the
+split: `<prefix>_gates` and `<prefix>_rhs` / `<prefix>_rhs_still`, the VM's bits exactly.
 
 The C text is the template `templates/driver.c.j2`; this module computes the numbers it
 needs (work offsets, the spans outside the gated ones, the rule blocks' constants) and
 renders it. The split stage's C (firing strengths, lane sums, rule-stage loops, box check)
 is `templates/split_stage.c.j2` with its numbers from `split_context`, shared with the
-stiff integrators' loops (`stiff_driver_source`: ETD2 evaluates its two stages with it).
+stiff integrators' loops (`stiff_driver_source`: ETD2 evaluates its two stages with it);
+the RK4 driver's shortcuts over theta are `templates/stage_shortcuts.c.j2`.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import jinja2
+import mpmath
+import numpy as np
 
 from rmfc_codegen.c_model import FunctionSpec, Layout
 
@@ -50,17 +56,51 @@ TEMPLATES = jinja2.Environment(
 # 0.89 us in index order (one chain of dependent adds per sum), 0.53 us with 8 lanes, 0.54 us
 # with 16 (the 625 square roots of phi bound it then).
 SUM_LANES = 8
+# phi = sum_j sqrt(mu_j (1 - mu_j)) (eq. 15) without a square root per rule (625 of them
+# took 0.53 us of the 0.9 us an evaluation took). For mu_j <= PHI_SPLIT, sqrt(1 - mu_j) is
+# the polynomial p of degree PHI_DEGREE (`phi_polynomial`, within 4e-17 of it there), and as
+# mu_j is the product of one membership A_k per input over a full grid of rules, sum_j
+# sqrt(mu_j) p(mu_j) = sum_d c_d prod_k (sum_l sqrt(A_kl) A_kl^d): a few hundred operations
+# over the memberships, whatever the number of rules. A rule past PHI_SPLIT has every
+# membership past it (each is <= 1; on the paper's grid, centres 0.8 or more apart, at most 2
+# labels per input are past 1/8, so at most 16 rules), so the C finds those by nested loops
+# over the labels past it and swaps their polynomial term for the square root. phi equals the
+# sum of square roots to about 1e-15 relative. (1/4 needs degree 12, 1/16 degree 7 but up to
+# 3 labels per input.)
+PHI_SPLIT = 0.125
+PHI_DEGREE = 9
+# Digits of the arithmetic that fits the polynomial (mpmath: the same coefficients, bit for
+# bit, on every machine, so the same C).
+PHI_FIT_DIGITS = 40
+# The projection's shortcut in the RK4 driver: at a stage state where every entry of a box
+# part (a joint's beta or omega) is strictly inside its box, the projection's factor is 0 and
+# theta_dot is the raw rate (4 operations an entry instead of 15, the same bits). The driver
+# proves it from x's extremes in each part (from the box check) and a bound on how far the
+# stage state moved from x (|c| (|a| + |b| (reach + spread)) per RK4 stage), with RAW_SLACK
+# of relative slack for the rounding of those bounds and of x + c d (1e-15 would do).
+RAW_SLACK = 1e-9
+# Linear stages: while a joint's beta part is provably inside its box, its rate is linear in
+# theta, m a - b (theta - theta0), so every RK4 stage state of that part is theta_n + alpha_k
+# (theta_n - theta0) + sum_i gamma_ki mu_i, scalars alpha, gamma from the stages' gains and
+# the stages' firing strengths mu_i. The driver then keeps those scalars instead of the
+# part's stage states and RK4 sums: its rule sums at a stage follow from theta_n . mu_k,
+# theta0 . mu_k and mu_i . mu_k, and one pass at the step's end writes theta_{n+1}. That
+# removes the part's four passes a step over x, xs, acc (the adapting regime is bound by
+# those). The same arithmetic to rounding; False: the stage-by-stage passes.
+LINEAR_STAGES = True
 # Operations per rule entry of the driver's C loops, for counting what it executes
-# (benchmarks/closed_loop.py): the sums per firing strength (phi's m - m m, fmax, sqrt and
-# its add) and per dot entry (a multiply and an add); the rate of one theta entry
+# (benchmarks/closed_loop.py): per dot entry a multiply and an add (one fused multiply-add
+# with FP_FAST_FMA; phi's are `phi_operations`, per rule base); the rate of one theta entry
 # (`laws.parameter_derivative`: 4 for the raw rate, 11 for the projection).
-SUM_OPS_PER_STRENGTH = 5  # (plus the firing strength's one product, `firing_products`)
 SUM_OPS_PER_DOT_ENTRY = 2
 RATE_OPS_PER_ENTRY = 15
 # ... and per entry of x and step: the RK4 sums (x + h/2 k1, acc += 2 k, x + c k, x += h/6
-# (acc + k4): 2 + 4 + 4 + 3), and the C box check's max and min per theta entry.
+# (acc + k4): 2 + 4 + 4 + 3); per beta entry in linear stages and step, the dots of stages
+# 2-4 (2 + 3 + 4 of them, 2 each) and the step's end (u = x - p, fu u, 4 weighted mu and the
+# sum: 12); the C box check's max, min and finiteness sum per theta entry.
 RK4_OPS_PER_ENTRY_STEP = 13
-BOX_OPS_PER_ENTRY_STEP = 2
+LINEAR_OPS_PER_ENTRY_STEP = 2 * (2 + 3 + 4) + 12
+BOX_OPS_PER_ENTRY_STEP = 4
 
 
 def _kron_levels(memberships: Sequence[tuple[int, int]]) -> list[int]:
@@ -77,18 +117,49 @@ def firing_products(memberships: Sequence[tuple[int, int]]) -> int:
     return sum(_kron_levels(memberships)[1:])
 
 
+def phi_operations(memberships: Sequence[tuple[int, int]], past: int = 0) -> int:
+    """Operations of phi over one rule base (templates/split_stage.c.j2): a square root per
+    membership, per membership and power an add and a multiply, per input after the first and
+    power a product, the polynomial's sum; and per rule past PHI_SPLIT (`past` of them) its
+    root's products, Horner's rule, the swap (2) and the square root with its m - m m (4)."""
+    labels = sum(c for _, c in memberships)
+    terms = PHI_DEGREE + 1
+    swap = len(memberships) - 1 + 2 * terms + 2 + 4
+    return labels + 2 * labels * terms + (len(memberships) - 1) * terms + 2 * terms + past * swap
+
+
+def phi_polynomial(split: float = PHI_SPLIT, degree: int = PHI_DEGREE) -> list[float]:
+    """Coefficients c_0, c_1, ... of the polynomial p with p(x) ~ sqrt(1 - x) on [0, split]
+    (phi's factor, eq. 15): mpmath's Chebyshev fit at PHI_FIT_DIGITS digits, rounded to
+    doubles."""
+    with mpmath.workdps(PHI_FIT_DIGITS):
+        coeffs = mpmath.chebyfit(lambda x: mpmath.sqrt(1 - x), [0, mpmath.mpf(split)],
+                                 degree + 1)
+    return [float(c) for c in reversed(coeffs)]
+
+
 def sum_groups(blocks: Sequence, n: int) -> list[dict]:
     """Per distinct firing-strength vector (mu_start), what the driver forms: the vector
     from its memberships ((offset, count) per input, first slowest), then the sums over it:
     phi into sums[2n + i] of every joint i reading it, beta_i . mu into sums[i] and
-    omega_i[:N] . mu into sums[n + i] (x offsets of beta_i, omega_i)."""
+    omega_i[:N] . mu into sums[n + i] (x offsets of beta_i, omega_i, with the index of the
+    pointer each is read through: 2 k and 2 k + 1 for block k);
+    the inputs' strides in the rule index; where its product R over the inputs after the
+    first (s entries) sits in the driver's R vector (rr)."""
     groups: dict[int, dict] = {}
-    for b in blocks:
-        g = groups.setdefault(b.mu_start, {"mu": b.mu_start, "rules": b.rules, "phi": [],
-                                           "dots": [], "memberships": list(b.memberships)})
+    rr = 0
+    for k, b in enumerate(blocks):
+        counts = [c for _, c in b.memberships]
+        strides = [int(np.prod(counts[i + 1:])) for i in range(len(counts))]  # first slowest
+        if b.mu_start not in groups:
+            groups[b.mu_start] = {"mu": b.mu_start, "rules": b.rules, "phi": [], "dots": [],
+                                  "memberships": list(b.memberships), "strides": strides,
+                                  "rr": rr, "s": b.rules // counts[0]}
+            rr += b.rules // counts[0]
+        g = groups[b.mu_start]
         g["phi"].append(2 * n + b.joint)
-        g["dots"].append((b.theta_start, b.joint))
-        g["dots"].append((b.theta_start + b.rules, n + b.joint))
+        g["dots"].append((b.theta_start, b.joint, 2 * k))
+        g["dots"].append((b.theta_start + b.rules, n + b.joint, 2 * k + 1))
     return [groups[k] for k in sorted(groups)]
 
 
@@ -109,32 +180,41 @@ def _block_constants(b: object) -> dict:
         return _c_float((upper + lower) / 2.0), _c_float((upper - lower) / 2.0)
 
     return {"a": b.theta_start, "pa": b.p_start, "mu": b.mu_start, "rules": b.rules,
+            "joint": b.joint,
             "beta": box(*b.beta_box), "omega": box(*b.omega_box),
             "inv_eps": _c_float(1.0 / b.eps_theta),
             "bounds": [_c_float(v) for v in (*b.beta_box, *b.omega_box, *b.vartheta_box)]}
 
 
 def split_context(specs: Mapping[str, FunctionSpec], blocks: Sequence, n: int,
-                  base: int) -> tuple[dict, int]:
+                  base: int, mu_copies: int = 1) -> tuple[dict, int]:
     """The template numbers of the split stage evaluation (templates/split_stage.c.j2, its
-    work from offset `base`: memberships | mu | sums (3n) | Kronecker levels (2 x kron_tmp)),
-    and the doubles it takes; shared by the RK4 driver and the ETD2 loop (rmfc_codegen.stiff).
+    work from offset `base`: memberships | mu (mu_copies of it: the RK4 driver keeps each
+    stage's) | sums (3n) | Kronecker levels (2 x kron_tmp) and R (n_rr), `sum_groups`), and
+    the doubles it takes; shared by the RK4 driver and the ETD2 loop (rmfc_codegen.stiff).
     With no blocks: the names the templates read, empty (no split)."""
+    phi = {"phi_split": _c_float(PHI_SPLIT), "phi_poly": [_c_float(c) for c in phi_polynomial()]}
     if not blocks:
         return {"memb_off": 0, "mu_off": 0, "sums_off": 0, "kron_off": 0, "kron_tmp": 0,
-                "memb_fn": "", "sums_fn": "", "lanes": SUM_LANES, "sum_groups": [],
-                "rule_blocks": []}, 0
+                "n_mu": 0, "n_memb": 0, "rr_off": 0, "memb_fn": "", "sums_fn": "",
+                "lanes": SUM_LANES,
+                "sum_groups": [], "rule_blocks": [], **phi}, 0
     n_memb = specs["rule_memberships"].nnz_out[0]
     n_mu = max(b.mu_start + b.rules for b in blocks)
-    # the largest level before a rule base's last (the firing strengths' scratch)
-    n_kron = max((_kron_levels(b.memberships)[-2] for b in blocks
-                  if len(b.memberships) > 2), default=1)
-    return {"memb_off": base, "mu_off": base + n_memb, "sums_off": base + n_memb + n_mu,
-            "kron_off": base + n_memb + n_mu + 3 * n, "kron_tmp": n_kron,
+    # the largest level before R, a rule base's product over its inputs after the first
+    # (the firing strengths' scratch)
+    n_kron = max((_kron_levels(b.memberships[1:])[-2] for b in blocks
+                  if len(b.memberships) > 3), default=1)
+    groups = sum_groups(blocks, n)
+    n_rr = sum(g["s"] for g in groups)
+    n_mus = mu_copies * n_mu
+    return {"memb_off": base, "mu_off": base + n_memb, "sums_off": base + n_memb + n_mus,
+            "kron_off": base + n_memb + n_mus + 3 * n, "kron_tmp": n_kron,
+            "n_mu": n_mu, "n_memb": n_memb,
             "memb_fn": specs["rule_memberships"].name, "sums_fn": specs["rhs_sums"].name,
-            "lanes": SUM_LANES, "sum_groups": sum_groups(blocks, n),
-            "rule_blocks": [_block_constants(b) for b in blocks]}, (
-        n_memb + n_mu + 3 * n + 2 * n_kron)
+            "lanes": SUM_LANES, "sum_groups": groups, "rr_off": 2 * n_kron,
+            "rule_blocks": [_block_constants(b) for b in blocks], **phi}, (
+        n_memb + n_mus + 3 * n + 2 * n_kron + n_rr)
 
 
 def complement(spans: tuple[tuple[int, int], ...], n_x: int) -> list[tuple[int, int]]:
@@ -191,13 +271,14 @@ def driver_source(
     rest = complement(spans, nx)  # all of x without gates
     n_rest = nx - sum(b - a for a, b in spans) if gates else 0  # rhs_still's output
     # work = [acc (nx) | xs (nx) | k (nx) | zero noise (2n) | y (ny) | gates (4 n_g) |
-    #         rest of xdot (n_rest; split: + gains (4n) + gates (n)) |
+    #         rest of xdot (n_rest; split: + gains (4n) + gates (n) + tau, ghat (2n)) |
     #         split: memberships (n_memb) + mu (n_mu) + sums (3n) + Kronecker levels
     #         (2 n_kron) | CasADi's work (sz_w)]
     g_off = 3 * nx + 2 * n + ny
     sz_w = max([f.sz_w for f in used] + [1])
-    n_r = n_rest + 5 * n if split else n_rest
-    ctx, n_split = split_context(specs, blocks if split else (), n, g_off + 4 * n_g + n_r)
+    n_r = n_rest + 7 * n if split else n_rest  # split: + gains (4n), gates (n), tau, ghat
+    ctx, n_split = split_context(specs, blocks if split else (), n, g_off + 4 * n_g + n_r,
+                                 mu_copies=4 if LINEAR_STAGES else 1)
     extra = n_r - n_rest + n_split
     still_copies = rest_copies(rest)
     sources = [("x", lay.q[0]), ("x", lay.qd[0]), ("x", lay.qM[0]), ("x", lay.qdM[0]),
@@ -215,6 +296,11 @@ def driver_source(
         **ctx,
         gain_at=n_rest,
         gate_at=n_rest + 4 * n,
+        tau_at=n_rest + 5 * n,
+        raw_slack=_c_float(RAW_SLACK),
+        linear=LINEAR_STAGES,
+        # each stage's firing strengths in their own copy (linear stages read all four)
+        mu_step=ctx["n_mu"] if LINEAR_STAGES else 0,
         vt=lay.vartheta[0],
         g_off=g_off,
         sz_arg=max(f.sz_arg for f in used),

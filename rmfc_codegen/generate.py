@@ -19,7 +19,7 @@ What is generated (every name carries the prefix, default "rmfc"):
   p) -> gate per joint` and `<p>_rhs_still(x, t, noise, p) -> xdot outside the gated spans`;
   with its split for the driver (`rule_blocks`): `<p>_rule_memberships(x, t, noise, p) ->
   membership degrees` and `<p>_rhs_sums(x, t, noise, p, sums) -> [xdot outside the gated spans;
-  gains; gates]`.
+  gains; gates; tau; ghat]`.
 - `<p>_drive(...)`: classical RK4 over many steps in C (no Python per step), noise held per
   noise period, decimated records [q, qd, qM, qdM, vartheta, tau, ghat] and the largest box
   violation over every step (`driver_source` documents the arguments). Its RK4 sums are the
@@ -279,9 +279,9 @@ def rule_blocks(closed_loop: object, lay: Layout) -> tuple:
             for blk, span in zip(blocks, lay.gated, strict=True)):
         raise GenerateError(f"rule blocks must tile the gated spans {lay.gated}")
     if sums_fn.n_in() != 5 or sums_fn.nnz_in(4) != 3 * lay.n or (
-            sums_fn.nnz_out(0) != n_rest + 5 * lay.n):
+            sums_fn.nnz_out(0) != n_rest + 7 * lay.n):
         raise GenerateError(f"rhs_sums must take (x, t, noise, p, sums[{3 * lay.n}]) and give "
-                            f"{n_rest + 5 * lay.n} entries; has {sums_fn}")
+                            f"{n_rest + 7 * lay.n} entries; has {sums_fn}")
     return blocks
 
 

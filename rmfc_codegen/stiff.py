@@ -333,7 +333,8 @@ def _split_pieces(sl: StiffLoop, prefix: str) -> dict[str, ca.Function]:
     sums = ca.MX.sym("sums", cl.rhs_sums.nnz_in(4))
     args, names = [x, t, nz, p, sums], ["x", "t", "noise", "p", "sums"]
     a, d, b, tau, ghat, varphi = sl.terms_sums.call(args, True, False)
-    rest = cl.rhs_sums.call(args, True, False)[0]
+    # without rhs_sums' last 2n entries (tau, ghat): k1_sums gives those on their own
+    rest = cl.rhs_sums.call(args, True, False)[0][: -2 * cl.config.n]
     return {"rule_memberships": renamed(cl.rule_memberships, f"{prefix}_rule_memberships"),
             "k1_sums": ca.Function(f"{prefix}_k1_sums", args, [rest, tau, ghat, a, d, b, varphi],
                                    names, ["rest", "tau", "ghat", "a", "d", "B", "varphi"],

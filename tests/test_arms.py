@@ -19,6 +19,7 @@ from rmfc_codegen.cli import main
 from rmfc_codegen.config import paper_config
 from rmfc_codegen.experiments import metrics, presets, runner
 from rmfc_codegen.experiments import setup as arm_setup
+from tests.test_compile import quick_build
 
 ROOT = Path(__file__).resolve().parents[1]
 PENDULUM = """name = "pendulum"
@@ -147,7 +148,8 @@ def _run(setup: arm_setup.ArmSetup, horizon: float, theta0: str = "nominal") -> 
     return result.trajectory
 
 
-def test_single_joint_converges(pendulum_file: Path) -> None:
+def test_single_joint_converges(pendulum_file: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    quick_build(monkeypatch)  # a 4 s run: the build is most of the time
     setup = arm_setup.setup_arm(pendulum_file, labels=3)
     assert setup.config.n == 1 and setup.config.rule_base == "per-joint"
     assert converges(_run(setup, 4.0))
@@ -159,7 +161,8 @@ def test_planar_three_link_per_joint_converges() -> None:
     assert converges(traj)
 
 
-def test_paper_arm_per_joint_converges() -> None:
+def test_paper_arm_per_joint_converges(monkeypatch: pytest.MonkeyPatch) -> None:
+    quick_build(monkeypatch)
     config = design.paper_arm_config("per-joint")
     real = derive.derive_dynamics(derive.paper_arm())
     cl = build.build_closed_loop(config, real)
@@ -172,7 +175,8 @@ def test_paper_arm_per_joint_converges() -> None:
     assert converges(traj)
 
 
-def test_spatial_six_dof_example_runs_to_its_end() -> None:
+def test_spatial_six_dof_example_runs_to_its_end(monkeypatch: pytest.MonkeyPatch) -> None:
+    quick_build(monkeypatch)
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("spatial_6dof",
@@ -207,7 +211,9 @@ def test_grid_refusal_through_the_cli(capsys: pytest.CaptureFixture) -> None:
 
 
 def test_simulate_command_on_a_urdf_writes_paper_outputs(capsys: pytest.CaptureFixture,
-                                                         tmp_path: Path) -> None:
+                                                         tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    quick_build(monkeypatch)  # the three-joint ETD2 build is most of a 0.5 s run's time
     urdf = tmp_path / "planar.urdf"
     urdf.write_text(arm_to_urdf(derive.shipped_arm("planar_3link"),
                                 limits=[(-2.0, 2.0)] * 3))

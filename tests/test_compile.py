@@ -1,15 +1,34 @@
 """compile.py: cffi build, on-disk cache keyed by source and flags, checksum-verified loads,
-readable compiler errors, concurrent builders."""
+readable compiler errors, concurrent builders; and QUICK_BUILD_FLAGS, the cheaper build other
+test modules use where their time is gcc's (`quick_build`), computing FAST_FLAGS' numbers."""
 
 from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from rmfc_codegen import compile as cc
+
+LONG_RUN = bool(os.environ.get("RMFC_LONG_RUN"))
+# RMFC_CFLAGS of tests whose time is the build, not the run, of generated C (a three-joint ETD2
+# unit: 1 s at -O0, 9 s at FAST_FLAGS): no optimisation, and, as in FAST_FLAGS, no contracted
+# multiply-add and no fast-math, so every operation rounds as in the FAST_FLAGS build
+# (test_quick_build_flags_compute_the_fast_flags_numbers) but the split driver's rule-sum
+# dots, which call fma() where -march=native gives FP_FAST_FMA (an ulp a term; the tests that
+# use it compare figures to tolerances, not bits).
+QUICK_BUILD_FLAGS = "-O0 -ffp-contract=off"
+
+
+def quick_build(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Build this test's generated C with QUICK_BUILD_FLAGS (FAST_FLAGS with RMFC_LONG_RUN=1)."""
+    if not LONG_RUN:
+        monkeypatch.setenv(cc.FLAGS_ENV, QUICK_BUILD_FLAGS)
+
 
 SOURCE = """
 double twice(double x) { return 2.0 * x; }
@@ -162,3 +181,36 @@ def test_syntax_error_in_generated_source_names_the_file(cache):
     assert err.path.name == "m_model.c" and err.path.read_text() == broken
     assert f"m_model.c:{line + 1}:" in err.stderr or f"m_model.c:{line}:" in err.stderr
     assert "error" in err.stderr
+
+
+# Element-wise loops (FAST_FLAGS vectorises them), a running sum and the libm calls CasADi's
+# generated C makes.
+KERNEL = r"""
+#include <math.h>
+void kernel(const double *x, double *y, int n)
+{
+    double s = 0.0;
+    int i;
+    for (i = 0; i < n; ++i) {
+        double a = x[i] * x[i] - 0.5 * x[i] + 1e-3 * i;
+        double b = exp(-a * a) / (1.0 + sqrt(fabs(a)));
+        y[i] = tanh(3.0 * b - x[i]) + fmax(0.0, b - a * b) + sin(a) * cos(b) + fmin(a, b) / 7.0;
+    }
+    for (i = 0; i < n; ++i) s += y[i] * x[i];
+    y[n] = s;
+}
+"""
+
+
+def test_quick_build_flags_compute_the_fast_flags_numbers(cache):
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-4, 4, 4096)
+    out = {}
+    for flags in (cc.FAST_FLAGS, tuple(QUICK_BUILD_FLAGS.split())):
+        lib = cc.compile_library(KERNEL, "void kernel(const double *, double *, int);",
+                                 name="t_flags", flags=flags)
+        y = np.zeros(x.size + 1)
+        lib.lib.kernel(lib.ffi.from_buffer("double[]", x),
+                       lib.ffi.from_buffer("double[]", y), x.size)
+        out[flags] = y.tobytes()
+    assert len(set(out.values())) == 1

@@ -20,6 +20,7 @@ from rmfc_codegen.config import paper_config
 from rmfc_codegen.experiments import presets, runner, setup
 from rmfc_codegen.generate import generate
 from rmfc_codegen.run_plan import make_plan
+from tests.test_compile import quick_build
 
 
 def _toy(rhs_expr, terms_expr) -> stiff.StiffLoop:
@@ -206,7 +207,7 @@ def test_etd2_loop_shares_the_rk4_drivers_split_stage_c():
     rk4 = generate(cl).source
     assert _split_text(etd, stiff.ETD_PREFIX) == _split_text(rk4, "rmfc")
     for name in ("_rule_memberships(", "_k1_sums(", "_rhs2_sums(", "_rule_stage1(",
-                 "_box_violation(x)"):
+                 "_box_violation(x, ext)"):
         assert stiff.ETD_PREFIX + name in etd
     unsplit = stiff.generate_compiled(replace(cl, rule_blocks=()), plant, 1 / 64000, "etd2")
     assert "_rule_stage0" not in unsplit.source and f"{stiff.ETD_PREFIX}_k1_still" in (
@@ -297,11 +298,13 @@ def test_simulate_defaults_to_etd2_capped_at_the_converged_step():
         presets.CONVERGED_METHOD, 2e-4)
 
 
-def test_halving_etd2_on_a_three_link_arm_changes_no_figure_by_one_percent():
+def test_halving_etd2_on_a_three_link_arm_changes_no_figure_by_one_percent(monkeypatch):
     """planar_3link (per-joint rule base, its own design defaults), 0-1 s from its
     nominal theta0: ETD2 at 1/64 ms against 1/128 ms, RMS, max |tau| and tau's total
     variation within 1 % (docs/step-study.md, "Other arms": over 2 s 0.50 %, where RK4 at
-    1/256 ms is still 26 % off in max |tau|)."""
+    1/256 ms is still 26 % off in max |tau|). The two builds (700 kB of C each, phi
+    unrolled for three joints) are most of the time: `quick_build`."""
+    quick_build(monkeypatch)
     arm = derive.shipped_arm("planar_3link")
     base = setup.setup_for(arm)
     figures = []

@@ -287,22 +287,36 @@ def test_compiles_warning_free(package_dir):
     )
 
 
-def test_cppcheck_is_clean(package_dir):
+# --inline-suppr: the only suppressions are the variableScope marks on CasADi's runtime
+# helpers (C89-style loop counters; a style hint, kept as CasADi writes them), see
+# export.ctext.annotate_helper. Everything else of warning/style/performance/portability counts.
+CPPCHECK_ARGS = ("--std=c99", "--inline-suppr", "--quiet", "--error-exitcode=1",
+                 "--enable=warning,style,performance,portability",
+                 "--suppress=missingIncludeSystem", ".")
+
+
+@pytest.fixture(scope="module")
+def cppcheck_runs(packages, tmp_path_factory) -> dict[str, tuple[int, str]]:
+    """precision -> (exit code, output) of cppcheck over that package. Both checks (~4 s
+    each) run at once: independent single-threaded processes, so a 2-core runner does the
+    two in the time of one."""
     cppcheck = need("cppcheck")
-    # --inline-suppr: the only suppressions are the variableScope marks on CasADi's runtime
-    # helpers (C89-style loop counters; a style hint, kept as CasADi writes them), see
-    # export.ctext.annotate_helper. Everything else of warning/style/performance/portability counts.
-    sh(
-        cppcheck,
-        "--std=c99",
-        "--inline-suppr",
-        "--quiet",
-        "--error-exitcode=1",
-        "--enable=warning,style,performance,portability",
-        "--suppress=missingIncludeSystem",
-        ".",
-        cwd=package_dir,
-    )
+    procs = {}
+    for precision in ("double", "float"):
+        out = tmp_path_factory.mktemp(f"cppcheck_{precision}")
+        export.write_package(packages[f"rmfc_paper_{precision}"], out)
+        procs[precision] = subprocess.Popen([cppcheck, *CPPCHECK_ARGS], cwd=out, text=True,
+                                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    runs = {}
+    for precision, proc in procs.items():
+        output, _ = proc.communicate(timeout=300)
+        runs[precision] = (proc.returncode, output)
+    return runs
+
+
+def test_cppcheck_is_clean(cppcheck_runs, precision):
+    code, output = cppcheck_runs[precision]
+    assert code == 0, f"cppcheck {' '.join(CPPCHECK_ARGS)} failed:\n{output}"
 
 
 def _undefined(nm: str, obj: Path) -> set[str]:

@@ -35,7 +35,13 @@ from tests.test_export import need, sh
 PREFIX = "rmfc_paper"
 UP = PREFIX.upper()
 FUZZ = Path(__file__).resolve().parent / "fuzz"
-FUZZ_SECONDS = int(os.environ.get("RMFC_FUZZ_SECONDS", "60"))  # CI: a minute
+LONG_RUN = bool(os.environ.get("RMFC_LONG_RUN"))
+# libFuzzer's time over both precisions: a minute with RMFC_LONG_RUN=1, 10 s in the default
+# suite (CI's 10-minute budget; the two sanitizer builds, ~10 s each, come on top); an
+# RMFC_FUZZ_SECONDS given overrides both.
+FUZZ_SECONDS_LONG, FUZZ_SECONDS_DEFAULT = 60, 10
+FUZZ_SECONDS = int(os.environ.get(
+    "RMFC_FUZZ_SECONDS", FUZZ_SECONDS_LONG if LONG_RUN else FUZZ_SECONDS_DEFAULT))
 Q, QD = np.array([-1.4, -1.1]), np.array([0.1, 0.2])  # a clean sample near the start
 # Outliers of every size, both signs (float: up to 1e30 so that the input is finite).
 SIZES = (1e-3, 0.1, 1.0, 4.0, 10.0, 1e3, 1e6, 1e12, 1e30)
@@ -366,32 +372,58 @@ def test_float_package_runs_1e8_samples(packages, tmp_path):
 # --- 6. the fuzz target -------------------------------------------------------------------
 
 
+@pytest.fixture(scope="module")
+def fuzz_runs(packages, controller, tmp_path_factory) -> dict[str, tuple[str, int, str]]:
+    """precision -> (build failure or "", libFuzzer's exit code, its stderr) of the libFuzzer
+    target built next to that package and run for RMFC_FUZZ_SECONDS / 2. Both precisions'
+    builds (~10 s each, most of the time), then both runs, go at once: independent
+    single-threaded processes, so a 2-core runner does the two in the time of one."""
+    clang = need("clang")
+    ad = controller.config.adaptation
+    defines = [f"-DFUZZ_EPS_THETA={ad.eps_theta!r}",
+               f"-DFUZZ_VARTHETA_MAX={{{', '.join(repr(v) for v in ad.vartheta_max)}}}"]
+    builds = {}
+    for precision in export.PRECISIONS:
+        folder = tmp_path_factory.mktemp(f"fuzz_{precision}")
+        export.write_package(packages[f"rmfc_paper_{precision}"], folder)
+        shutil.copy(FUZZ / "step_fuzz.c", folder)
+        cmd = [clang, "-std=c99", "-g", "-O1", "-ffp-contract=off",
+               "-fsanitize=fuzzer,address,undefined", "-fno-sanitize-recover=all", *defines,
+               "-o", "step_fuzz", "step_fuzz.c", "-lm"]
+        builds[precision] = (folder, cmd, subprocess.Popen(
+            cmd, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    seconds = max(1, FUZZ_SECONDS // 2)
+    runs, out = {}, {}
+    for precision, (folder, cmd, build) in builds.items():
+        text, _ = build.communicate(timeout=300)
+        if build.returncode != 0:
+            out[precision] = (f"{' '.join(cmd)} failed:\n{text}", 0, "")
+            continue
+        log = (folder / "fuzz.log").open("w")  # a file, not a pipe: two runs write at once
+        runs[precision] = (log, subprocess.Popen(
+            # ru_maxrss survives exec, so the RSS limit would count this pytest process's
+            # peak: no RSS limit, a limit per allocation instead.
+            [str(folder / "step_fuzz"), f"-max_total_time={seconds}", "-rss_limit_mb=0",
+             "-malloc_limit_mb=256", "-print_final_stats=1"],
+            cwd=folder, stdout=subprocess.DEVNULL, stderr=log,
+            env={**os.environ, "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1"}))
+    for precision, (log, proc) in runs.items():
+        code = proc.wait(timeout=seconds + 120)
+        log.close()
+        out[precision] = ("", code, Path(log.name).read_text(errors="replace"))
+    return out
+
+
 @EACH
-def test_fuzz_target_under_asan_and_ubsan(packages, precision, controller, tmp_path):
+def test_fuzz_target_under_asan_and_ubsan(fuzz_runs, precision):
     """libFuzzer over the step's inputs and state (tests/fuzz/step_fuzz.c: samples of any
     bits, gate open or not, in place or not, any sample counter) for RMFC_FUZZ_SECONDS / 2
     per precision under ASan and UBSan; a crash, a sanitizer report, a non-finite torque
     with status OK, a box violation or a refused sample that changed z fails."""
-    clang = need("clang")
-    ad = controller.config.adaptation
-    export.write_package(packages[f"rmfc_paper_{precision}"], tmp_path)
-    shutil.copy(FUZZ / "step_fuzz.c", tmp_path)
-    defines = [f"-DFUZZ_EPS_THETA={ad.eps_theta!r}",
-               f"-DFUZZ_VARTHETA_MAX={{{', '.join(repr(v) for v in ad.vartheta_max)}}}"]
-    sh(clang, "-std=c99", "-g", "-O1", "-ffp-contract=off",
-       "-fsanitize=fuzzer,address,undefined", "-fno-sanitize-recover=all", *defines,
-       "-o", "step_fuzz", "step_fuzz.c", "-lm", cwd=tmp_path)
-    seconds = max(1, FUZZ_SECONDS // 2)
-    proc = subprocess.run(
-        # ru_maxrss survives exec, so the RSS limit would count this pytest process's peak:
-        # no RSS limit, a limit per allocation instead.
-        [str(tmp_path / "step_fuzz"), f"-max_total_time={seconds}", "-rss_limit_mb=0",
-         "-malloc_limit_mb=256", "-print_final_stats=1"],
-        cwd=tmp_path, capture_output=True, text=True, timeout=seconds + 120,
-        env={**os.environ, "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1"},
-    )
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    assert "stat::number_of_executed_units" in proc.stderr
+    failure, code, stderr = fuzz_runs[precision]
+    assert not failure, failure
+    assert code == 0, stderr[-4000:]
+    assert "stat::number_of_executed_units" in stderr
 
 
 def test_cli_gate_options_reach_the_package(tmp_path):

@@ -8,6 +8,7 @@ test reads the x86 MXCSR flags (denormal operand, underflow) around each step in
 
 from __future__ import annotations
 
+import os
 import platform
 import re
 
@@ -19,12 +20,22 @@ import derive
 from rmfc_codegen import export
 from rmfc_codegen.build import build_controller
 from rmfc_codegen.cli import main
+from rmfc_codegen.design import defaults, reference
 from rmfc_codegen.export import ExportOptions, HostController
 from rmfc_codegen.export.step import MU_FLOOR, embedded_step, initial_z
 from rmfc_codegen.initialise import random_theta0
 from tests.test_export import M4_FLAGS, PREFIX, need, sh
 
 FAR = [(2.9, -2.9, 2.9, -2.9), (-3.0, 3.0, 3.0, 3.0), (2.5, 2.5, -2.5, 2.5)]
+# s between the design's path samples in the fast three-joint test: 10 times PATH_STEP, so
+# 201 samples still span the whole PATH_HORIZON
+COARSE_PATH_STEP = 10 * reference.PATH_STEP
+
+
+def _coarse_path(ref, horizon: float = reference.PATH_HORIZON,
+                 step: float = COARSE_PATH_STEP) -> reference.ReferencePath:
+    return reference.reference_path(ref, horizon, step)
+
 
 FLAGS_MAIN = r"""
 #include <stdio.h>
@@ -139,12 +150,28 @@ def test_paper_packages_do_not_warn():
         assert export.budget_warnings(data.resources, 1e-3, export.DEFAULT_MAX_STATE_BYTES) == []
 
 
-def test_three_joint_grid_warns():
-    report = export.export_report("planar_3link", ExportOptions(rule_base="grid"))
+def _check_three_joint_grid_warns(report: export.ExportReport) -> None:
     assert report.resources.state_bytes_ilp32 > 10**6
     assert any("--max-state-bytes 65536" in w for w in report.warnings)
     slow = export.budget_warnings(report.resources, 1e-4, 2 * 10**6)
     assert len(slow) == 1 and "longer than the sample period" in slow[0]
+
+
+def test_three_joint_grid_warns(monkeypatch):
+    """planar_3link's grid (15 625 rules per joint) with the design's reference path sampled
+    COARSE_PATH_STEP apart: the path sets the open parameters' values, not the package's
+    sizes or operations, which are what the warnings are about (3 x 15 625 firing strengths
+    at each of the full path's 2 001 samples take 3/4 of the full export's 30 s)."""
+    monkeypatch.setattr(defaults, "reference_path", _coarse_path)
+    _check_three_joint_grid_warns(export.export_report("planar_3link",
+                                                       ExportOptions(rule_base="grid")))
+
+
+@pytest.mark.skipif(not os.environ.get("RMFC_LONG_RUN"), reason="set RMFC_LONG_RUN=1: the "
+                    "export at the design's full path (about 30 s)")
+def test_three_joint_grid_warns_with_the_full_design_path():
+    _check_three_joint_grid_warns(export.export_report("planar_3link",
+                                                       ExportOptions(rule_base="grid")))
 
 
 def test_cli_prints_the_warning(tmp_path, capsys):

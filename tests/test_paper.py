@@ -1,12 +1,14 @@
 """`rmfc paper`: the paper's four scenarios reproduce (spec Section 7), and the outputs have
 the documented form. The four 20 s runs happen once, in a module fixture, with the default
-(fastest) backend, at 1/16 ms, 16 times the converged default step, to save the time: the
-tracking criteria hold with wide margins at every step from 1 ms to 1/256 ms
-(docs/open-parameters.md, "Integration step"); the torque figures do not (docs/step-study.md)."""
+(fastest) backend, at 1/4 ms, 64 times the converged default step (1/16 ms with
+RMFC_LONG_RUN=1), to save the time: the tracking criteria hold with wide margins at every
+step from 1 ms to 1/256 ms (docs/open-parameters.md, "Integration step"); the torque figures
+do not (docs/step-study.md)."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -18,7 +20,11 @@ from rmfc_codegen import build, simulate
 from rmfc_codegen.cli import main
 from rmfc_codegen.experiments import metrics, presets, runner, step_study, writer
 
-TEST_STEP = 6.25e-5  # 1/16 ms: 1/16 of the default's cost; docs/open-parameters.md
+LONG_RUN = bool(os.environ.get("RMFC_LONG_RUN"))
+# The fixture's step: 1/4 ms in the default suite, 1/16 ms with RMFC_LONG_RUN=1. Measured at
+# seed 0: every 10-20 s RMS at 1/4 ms is below 0.033 rad (the test's bound 0.1), those above
+# 1 mrad within 1 % of 1/16 ms's, and every 2-10 s pair is ordered as at 1/16 ms.
+TEST_STEP = 6.25e-5 if LONG_RUN else 2.5e-4
 
 
 @pytest.fixture(scope="module")
