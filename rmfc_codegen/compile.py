@@ -54,8 +54,9 @@ DEFAULT_FLAGS: tuple[str, ...] = ("-O2",)
 # with run-time alias checks), -march=native (AVX), -ffp-contract=off (no fused multiply-add,
 # so the arithmetic stays the virtual machine's, bit for bit). ~5x faster at n = 2.
 # -fpeel-loops: gcc then unrolls the driver's short loops over its SUM_LANES partial sums,
-# which keeps the sums in registers (at plain -O2 they went through memory on every entry:
-# the paper arm's rule sums 0.35 against 0.17 us); no effect on a result.
+# which keeps the sums in registers (at plain -O2 they go through memory on every entry;
+# `RMFC_CFLAGS="<these flags without it>" python benchmarks/closed_loop.py --no-full`: driver
+# / Numba 0.65 dead zone, 0.56 adapting, against 0.41 / 0.44); no effect on a result.
 FAST_FLAGS: tuple[str, ...] = (
     "-O2", "-fno-math-errno", "-fvect-cost-model=dynamic", "-march=native", "-ffp-contract=off",
     "-fpeel-loops",

@@ -50,14 +50,13 @@ TEMPLATES = jinja2.Environment(
 )
 
 
-# Lanes of the driver's rule sums: entry j of a sum goes to partial sum j % SUM_LANES, the
-# partial sums are added in lane order at the end (a fixed order, the same bits from any C
-# compiler). gcc vectorises the lanes; paper arm, 5 sums over 625 rules, -O2 -march=native:
-# 0.89 us in index order (one chain of dependent adds per sum), 0.53 us with 8 lanes, 0.54 us
-# with 16 (the 625 square roots of phi bound it then).
+# Lanes of the driver's rule sums: entry j of a block of a dot goes to partial sum
+# j % SUM_LANES, the partial sums are added in lane order (a fixed order, the same bits from
+# any C compiler). In index order a sum is one chain of dependent adds; gcc vectorises the
+# lanes, 8 of them two AVX2 vectors per dot, which with four dots still fit the registers.
 SUM_LANES = 8
-# phi = sum_j sqrt(mu_j (1 - mu_j)) (eq. 15) without a square root per rule (625 of them
-# took 0.53 us of the 0.9 us an evaluation took). For mu_j <= PHI_SPLIT, sqrt(1 - mu_j) is
+# phi = sum_j sqrt(mu_j (1 - mu_j)) (eq. 15) without a square root per rule (625 square roots
+# an evaluation bound the rule sums before). For mu_j <= PHI_SPLIT, sqrt(1 - mu_j) is
 # the polynomial p of degree PHI_DEGREE (`phi_polynomial`, within 4e-17 of it there), and as
 # mu_j is the product of one membership A_k per input over a full grid of rules, sum_j
 # sqrt(mu_j) p(mu_j) = sum_d c_d prod_k (sum_l sqrt(A_kl) A_kl^d): a few hundred operations
@@ -117,15 +116,14 @@ def firing_products(memberships: Sequence[tuple[int, int]]) -> int:
     return sum(_kron_levels(memberships)[1:])
 
 
-def phi_operations(memberships: Sequence[tuple[int, int]], past: int = 0) -> int:
+def phi_operations(memberships: Sequence[tuple[int, int]]) -> int:
     """Operations of phi over one rule base (templates/split_stage.c.j2): a square root per
     membership, per membership and power an add and a multiply, per input after the first and
-    power a product, the polynomial's sum; and per rule past PHI_SPLIT (`past` of them) its
-    root's products, Horner's rule, the swap (2) and the square root with its m - m m (4)."""
+    power a product, the polynomial's sum. Not counted: the few rules past PHI_SPLIT, whose
+    terms are swapped for their square roots (on the paper's grid at most 16)."""
     labels = sum(c for _, c in memberships)
     terms = PHI_DEGREE + 1
-    swap = len(memberships) - 1 + 2 * terms + 2 + 4
-    return labels + 2 * labels * terms + (len(memberships) - 1) * terms + 2 * terms + past * swap
+    return labels + 2 * labels * terms + (len(memberships) - 1) * terms + 2 * terms
 
 
 def phi_polynomial(split: float = PHI_SPLIT, degree: int = PHI_DEGREE) -> list[float]:

@@ -85,14 +85,19 @@ def test_split_driver_step_equals_the_vm_step(paper_dynamics, rule_base, adaptin
 
 
 def test_rule_sums_run_in_lanes_over_every_rule(paper_dynamics):
-    """The generated sums loop takes SUM_LANES entries per pass and the remainder after, and
-    the unit names every piece the split driver calls."""
+    """The generated rule sums take the rules as K blocks (one per label of the first input)
+    of N / K entries, SUM_LANES entries per pass and the remainder after, and the unit names
+    every piece the split driver calls."""
     cl = build_closed_loop(paper_config(), paper_dynamics)
     src = generate(cl).source
-    rules = cl.controller.rules
-    assert f"j + {SUM_LANES} <= {rules}" in src
-    for name in ("rmfc_rule_memberships", "rmfc_firing", "rmfc_rhs_sums", "rmfc_rule_stage0",
-                 "rmfc_box_violation"):
+    start = src.index("static void rmfc_rule_sums(")
+    body = src[start: src.index("\n}\n", start)]
+    labels = cl.config.labels[0].count
+    block = cl.controller.rules // labels
+    assert f"i0 < {labels}; ++i0" in body and f"j + {SUM_LANES} <= {block}" in body
+    assert f"j < {block}; ++j, ++l" in body  # the remainder, lane by lane
+    for name in ("rmfc_rule_memberships", "rmfc_firing", "rmfc_strengths", "rmfc_rhs_sums",
+                 "rmfc_rule_stage0", "rmfc_box_violation", "rmfc_linear_dots"):
         assert name in src
 
 

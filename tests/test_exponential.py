@@ -7,7 +7,6 @@ templates/split_stage.c.j2) to 1e-12 on a step and to the loop's own rounding ov
 from __future__ import annotations
 
 from dataclasses import replace
-from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -21,24 +20,8 @@ from rmfc_codegen.experiments import presets, runner, setup
 from rmfc_codegen.generate import generate
 from rmfc_codegen.run_plan import make_plan
 from tests.test_compile import quick_build
-
-
-def _toy(rhs_expr, terms_expr) -> stiff.StiffLoop:
-    """A one-joint 'closed loop' x = [q, qd, z] with the given rhs and stiff terms (as in
-    tests/test_stiff.py)."""
-    x, t = ca.MX.sym("x", 3), ca.MX.sym("t")
-    nz, p = ca.MX.sym("noise", 2), ca.MX.sym("p", 1)
-    args = [x, t, nz, p]
-    rhs = ca.Function("rhs", args, [rhs_expr(x, t)])
-    a, d, b = terms_expr(x)
-    terms = ca.Function("terms", args, [a, d, b, x[0], x[1], 0 * x[0]])  # varphi 0
-    cl = SimpleNamespace(config=SimpleNamespace(n=1), n_x=3, n_p=1, q=slice(0, 1),
-                         qd=slice(1, 2))
-    return stiff.StiffLoop(cl, terms, rhs, False)
-
-
-def _pendulum(x, t):
-    return ca.vertcat(x[1], -ca.sin(x[0]) + 0.1 * ca.cos(t), -x[2] + x[0])
+from tests.test_driver_split import _edge_state
+from tests.test_stiff import _pendulum, _toy, assert_second_order
 
 
 def _phis_expm(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -85,7 +68,7 @@ def test_etd2_is_exact_on_a_linear_stiff_plant_block():
     # the exact flow e^{hL} x + h phi_1(hL) N, here from scipy's expm of the augmented matrix
     lam, h, c = 2e6, 1e-5, 3e6
     sl = _toy(lambda x, t: ca.vertcat(x[1], -2 * lam * x[1] - lam**2 * x[0] + c, 0 * x[2]),
-              lambda x: (ca.MX(-(lam**2)), ca.MX(-2 * lam), ca.MX(1.0)))
+              lambda x: (ca.MX(-(lam**2)), ca.MX(-2 * lam), ca.MX(1.0)), varphi=True)
     f = stiff.etd2_step(sl, h)
     x = np.array([1e-3, -3e2, 0.5])
     got = np.asarray(f(x, 0.0, np.zeros(2), 0.0)[0]).ravel()
@@ -100,21 +83,8 @@ def test_etd2_is_exact_on_a_linear_stiff_plant_block():
 def test_etd2_is_second_order_with_an_inexact_linear_part():
     # the linear part deliberately wrong (as in test_stiff's ROS2 test): the remainder is
     # explicit, ETD2RK keeps order 2, so halving h divides the error at t = 1 by 4
-    sl = _toy(_pendulum, lambda x: (-0.5 * ca.cos(x[0]), ca.MX(0.3), ca.MX(1.0)))
-    x0 = np.array([1.0, 0.0, 0.2])
-    xs, ts = ca.MX.sym("x", 3), ca.MX.sym("t")
-    ref = ca.integrator("ref", "cvodes", {"x": xs, "t": ts, "ode": _pendulum(xs, ts)}, 0, 1.0,
-                        {"abstol": 1e-13, "reltol": 1e-13})
-    exact = np.asarray(ref(x0=x0)["xf"]).ravel()
-    errors = []
-    for m in (40, 80, 160):
-        f = stiff.etd2_step(sl, 1.0 / m)
-        x = x0.copy()
-        for k in range(m):
-            x = np.asarray(f(x, k / m, np.zeros(2), 0.0)[0]).ravel()
-        errors.append(np.abs(x - exact).max())
-    ratios = [errors[i] / errors[i + 1] for i in range(2)]
-    assert all(3.6 < r < 4.4 for r in ratios), (errors, ratios)
+    sl = _toy(_pendulum, lambda x: (-0.5 * ca.cos(x[0]), ca.MX(0.3), ca.MX(1.0)), varphi=True)
+    assert_second_order(lambda h: stiff.etd2_step(sl, h))
 
 
 def _scenario(scenario: str) -> tuple:
@@ -226,18 +196,7 @@ def test_split_etd2_step_equals_the_vm_step(rule_base, adapting):
                                                 d0=(0.0 if adapting else 1e3,) * config.n))
     plant = derive.derive_dynamics(derive.paper_arm())
     cl = build.build_closed_loop(config, plant)
-    ad, rules, rng = config.adaptation, cl.controller.rules, np.random.default_rng(5 + adapting)
-    theta = []
-    for i in range(config.n):
-        beta = rng.uniform(-1, 1, rules) * ad.beta_max[i]
-        beta[::3] = ad.beta_max[i] + rng.uniform(-0.01, 0.01, beta[::3].size)
-        omega = rng.uniform(ad.omega_min[i], ad.omega_max[i], rules + 1)
-        omega[::4] = ad.omega_min[i] + rng.uniform(-0.01, 0.01, omega[::4].size)
-        theta.append(np.concatenate([beta, omega]))
-    theta = np.concatenate(theta)
-    x0 = build.initial_state(cl, theta, q0=np.asarray(config.reference.q0) + 0.4 * adapting)
-    x0[cl.vartheta] = np.asarray(ad.vartheta_max) + 0.002
-    theta0 = theta + rng.uniform(-0.05, 0.05, theta.size)
+    x0, theta0 = _edge_state(cl, np.random.default_rng(5 + adapting), 0.4 * adapting)
     plan = make_plan(cl, x0, 2 / 64000, 1 / 64000, None, theta0, 1, 0.0)
     vm = stiff.run_vm(cl, plant, plan, every_step=True, method="etd2")
     c = stiff.run_compiled(cl, plant, plan, every_step=True, method="etd2")

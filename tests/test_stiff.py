@@ -17,24 +17,25 @@ from rmfc_codegen.experiments import presets
 from rmfc_codegen.run_plan import make_plan
 
 
-def _toy(rhs_expr, terms_expr) -> stiff.StiffLoop:
-    """A one-joint 'closed loop' x = [q, qd, z] with the given rhs and stiff terms."""
+def _toy(rhs_expr, terms_expr, varphi: bool = False) -> stiff.StiffLoop:
+    """A one-joint 'closed loop' x = [q, qd, z] with the given rhs and stiff terms (varphi:
+    the terms end with a varphi of 0, as ETD2's take them; tests/test_exponential.py)."""
     x, t = ca.MX.sym("x", 3), ca.MX.sym("t")
     nz, p = ca.MX.sym("noise", 2), ca.MX.sym("p", 1)
     args = [x, t, nz, p]
     rhs = ca.Function("rhs", args, [rhs_expr(x, t)])
     a, d, b = terms_expr(x)
-    terms = ca.Function("terms", args, [a, d, b, x[0], x[1]])
+    terms = ca.Function("terms", args, [a, d, b, x[0], x[1]] + ([0 * x[0]] if varphi else []))
     cl = SimpleNamespace(config=SimpleNamespace(n=1), n_x=3, n_p=1, q=slice(0, 1),
                          qd=slice(1, 2))
     return stiff.StiffLoop(cl, terms, rhs, False)
 
 
-def _integrate(sl: stiff.StiffLoop, x0: np.ndarray, h: float, steps: int) -> np.ndarray:
-    f = stiff.ros2_step(sl, h)
+def _integrate(step: ca.Function, x0: np.ndarray, h: float, steps: int) -> np.ndarray:
+    """`steps` steps of size h of a step function f(x, t, noise, p) from x0."""
     x = np.asarray(x0, dtype=float)
     for k in range(steps):
-        x = np.asarray(f(x, k * h, np.zeros(2), 0.0)[0]).ravel()
+        x = np.asarray(step(x, k * h, np.zeros(2), 0.0)[0]).ravel()
     return x
 
 
@@ -42,18 +43,25 @@ def _pendulum(x, t):
     return ca.vertcat(x[1], -ca.sin(x[0]) + 0.1 * ca.cos(t), -x[2] + x[0])
 
 
-def test_ros2_is_second_order_with_an_inexact_jacobian():
-    # J's plant block deliberately wrong (half of -cos q, nothing for qd): a W-method keeps
-    # its order, so halving h divides the error at t = 1 by 4.
-    sl = _toy(_pendulum, lambda x: (-0.5 * ca.cos(x[0]), ca.MX(0.3), ca.MX(1.0)))
+def assert_second_order(step_of) -> None:
+    """The error at t = 1 of the step functions step_of(h) on _pendulum, against CVODES at
+    1e-13, falls by 4 (3.6-4.4) each time h halves (1/40, 1/80, 1/160)."""
     x0 = np.array([1.0, 0.0, 0.2])
     xs, ts = ca.MX.sym("x", 3), ca.MX.sym("t")
     ref = ca.integrator("ref", "cvodes", {"x": xs, "t": ts, "ode": _pendulum(xs, ts)}, 0, 1.0,
                         {"abstol": 1e-13, "reltol": 1e-13})
     exact = np.asarray(ref(x0=x0)["xf"]).ravel()
-    errors = [np.abs(_integrate(sl, x0, 1.0 / m, m) - exact).max() for m in (40, 80, 160)]
+    errors = [np.abs(_integrate(step_of(1.0 / m), x0, 1.0 / m, m) - exact).max()
+              for m in (40, 80, 160)]
     ratios = [errors[i] / errors[i + 1] for i in range(2)]
     assert all(3.6 < r < 4.4 for r in ratios), (errors, ratios)
+
+
+def test_ros2_is_second_order_with_an_inexact_jacobian():
+    # J's plant block deliberately wrong (half of -cos q, nothing for qd): a W-method keeps
+    # its order, so halving h divides the error at t = 1 by 4.
+    sl = _toy(_pendulum, lambda x: (-0.5 * ca.cos(x[0]), ca.MX(0.3), ca.MX(1.0)))
+    assert_second_order(lambda h: stiff.ros2_step(sl, h))
 
 
 def test_ros2_damps_a_stiff_mode_without_alternating_sign():
